@@ -1,0 +1,382 @@
+"""The course kit: student notebooks made from the instructor's, and run the same way every time.
+
+Why this exists: the instructor keeps one notebook per stage in ``solutions/`` with the answers
+between nbgrader's ``### BEGIN SOLUTION`` / ``### END SOLUTION`` markers. Students get
+``notebooks/``, generated from it here, never edited by hand, and a test
+(``tests/test_coursekit.py::test_notebooks_in_sync``) fails when the two drift apart.
+
+``pytest --nbval`` compares every cell's stored output with a fresh run, so the stored outputs must
+come from a run under the same conditions as the test: the same kernel, the notebook's folder as
+working directory and the same environment (:func:`notebook_env`, which ``conftest.py`` applies
+too). :func:`execute_notebook` records outputs that way.
+
+An unanswered exercise raises ``NotImplementedError`` with a hint. A notebook calls exercise
+functions through :func:`exercise`, so the rest of the notebook still runs on labkit's reference
+implementation.
+
+Command line: ``python -m labkit notebooks [--execute] [--only 01]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import functools
+import json
+import os
+import sys
+import time
+import uuid
+from collections.abc import Callable, MutableMapping
+from pathlib import Path
+from typing import Any, TypeVar
+
+import nbformat
+from nbformat import NotebookNode
+
+__all__ = [
+    "NOTEBOOK_ENV",
+    "NOTEBOOK_ENV_UNSET",
+    "DEFAULT_HINT",
+    "strip_solutions",
+    "student_notebook",
+    "write_student_notebooks",
+    "apply_notebook_env",
+    "notebook_env",
+    "execute_notebook",
+    "sync_check",
+    "exercise",
+    "main",
+]
+
+BEGIN_SOLUTION = "### BEGIN SOLUTION"
+END_SOLUTION = "### END SOLUTION"
+BEGIN_HIDDEN = "### BEGIN HIDDEN TESTS"
+END_HIDDEN = "### END HIDDEN TESTS"
+HINT_PREFIX = "### HINT:"
+DEFAULT_HINT = "Exercise not answered yet: write your code where it says YOUR CODE HERE"
+
+NOTEBOOK_PATTERN = "[0-9][0-9]_*.ipynb"
+
+# Pinned for every notebook kernel: by execute_notebook (recording) and by conftest.py (testing).
+# Two threads keep float results and timings independent of the machine's core count;
+# a fixed hash seed keeps set/dict iteration order of strings stable between runs.
+NOTEBOOK_ENV: dict[str, str] = {
+    "OMP_NUM_THREADS": "2",
+    "MKL_NUM_THREADS": "2",
+    "OPENBLAS_NUM_THREADS": "2",
+    "PYTHONHASHSEED": "0",
+    # debugpy otherwise warns about frozen modules on stderr at kernel start.
+    "PYDEVD_DISABLE_FILE_VALIDATION": "1",
+}
+# Removed, so that ipykernel picks its inline backend and figures are stored as images.
+# LABKIT_NOTEBOOK_SCALE (how big the notebooks' runs are) is passed through untouched.
+NOTEBOOK_ENV_UNSET: tuple[str, ...] = ("MPLBACKEND",)
+
+
+# --------------------------------------------------------------------------- solutions -> student
+
+
+def strip_solutions(source: str) -> str:
+    """Return ``source`` with solution regions replaced by a stub and hidden tests removed.
+
+    Each ``### BEGIN SOLUTION`` … ``### END SOLUTION`` region becomes ``# YOUR CODE HERE`` and
+    ``raise NotImplementedError("<hint>")`` at the BEGIN line's indentation. The hint is taken from
+    a ``### HINT: text`` line when it is the first line inside the region, else
+    :data:`DEFAULT_HINT`. ``### BEGIN HIDDEN TESTS`` … ``### END HIDDEN TESTS`` regions are dropped.
+
+    Raises:
+        ValueError: a nested or unclosed region or a stray END marker; the message names the
+            (1-based) line.
+    """
+    out: list[str] = []
+    region: str | None = None  # None, "solution" or "hidden"
+    begin_line = 0
+    indent = ""
+    region_lines: list[str] = []
+
+    for number, line in enumerate(source.split("\n"), start=1):
+        marker = line.strip()
+        if marker in (BEGIN_SOLUTION, BEGIN_HIDDEN):
+            if region is not None:
+                raise ValueError(
+                    f"line {number}: {marker!r} inside the region opened on line {begin_line}"
+                    " (regions cannot be nested)"
+                )
+            region = "solution" if marker == BEGIN_SOLUTION else "hidden"
+            begin_line = number
+            indent = line[: len(line) - len(line.lstrip())]
+            region_lines = []
+        elif marker in (END_SOLUTION, END_HIDDEN):
+            expected = END_SOLUTION if region == "solution" else END_HIDDEN
+            if region is None or marker != expected:
+                raise ValueError(f"line {number}: {marker!r} without a matching BEGIN marker")
+            if region == "solution":
+                out.append(f"{indent}# YOUR CODE HERE")
+                out.append(f"{indent}raise NotImplementedError({_hint(region_lines)})")
+            region = None
+        elif region is not None:
+            region_lines.append(line)
+        else:
+            out.append(line)
+
+    if region is not None:
+        opened = BEGIN_SOLUTION if region == "solution" else BEGIN_HIDDEN
+        raise ValueError(f"line {begin_line}: {opened!r} is never closed")
+    return "\n".join(out)
+
+
+def _hint(region_lines: list[str]) -> str:
+    """The hint of a solution region as a Python string literal."""
+    first = region_lines[0].strip() if region_lines else ""
+    hint = first[len(HINT_PREFIX):].strip() if first.startswith(HINT_PREFIX) else ""
+    # A JSON string is also a valid Python string literal, in double quotes.
+    return json.dumps(hint or DEFAULT_HINT, ensure_ascii=False)
+
+
+def student_notebook(nb: NotebookNode) -> NotebookNode:
+    """Return a student copy of an instructor notebook: solutions stripped, no outputs.
+
+    Code cells lose their outputs, execution counts and execution timestamps; markdown and
+    notebook metadata are kept. ``nb`` itself is not modified.
+
+    Raises:
+        ValueError: bad solution markers; the message names the cell and the line.
+    """
+    student = copy.deepcopy(nb)
+    for index, cell in enumerate(student.cells):
+        if cell.cell_type != "code":
+            continue
+        try:
+            cell.source = strip_solutions(cell.source)
+        except ValueError as error:
+            raise ValueError(f"code cell {index}: {error}") from None
+        cell.outputs = []
+        cell.execution_count = None
+        cell.metadata.pop("execution", None)
+    return student
+
+
+def _notebooks_in(folder: Path, only: str | None = None) -> list[Path]:
+    """The numbered notebooks ``NN_*.ipynb`` of ``folder``, sorted, optionally by prefix."""
+    paths = sorted(folder.glob(NOTEBOOK_PATTERN))
+    if only is not None:
+        paths = [path for path in paths if path.name.startswith(only)]
+    return paths
+
+
+def _write_atomic(nb: NotebookNode, path: Path) -> None:
+    """Write ``nb`` to ``path`` so that a reader never sees a half-written file."""
+    text = nbformat.writes(nb)
+    if not text.endswith("\n"):
+        text += "\n"
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    # os.open with 0o666 lets the umask decide the mode, like a plain open() would
+    # (tempfile.mkstemp would leave the notebook readable by its owner only).
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as file:
+            file.write(text)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_student_notebooks(
+    solutions_dir: str | Path = "solutions",
+    notebooks_dir: str | Path = "notebooks",
+    only: str | None = None,
+) -> list[Path]:
+    """Write ``notebooks/NN_*.ipynb`` from each ``solutions/NN_*.ipynb``; return the paths written.
+
+    The student copies have no outputs: run :func:`execute_notebook` on them afterwards.
+    ``only`` restricts the work to notebooks whose name starts with it (e.g. ``"01"``).
+    """
+    solutions, notebooks = Path(solutions_dir), Path(notebooks_dir)
+    if not solutions.is_dir():
+        raise FileNotFoundError(f"no solutions folder at {solutions}")
+    notebooks.mkdir(parents=True, exist_ok=True)
+    written = []
+    for source in _notebooks_in(solutions, only):
+        nb = nbformat.read(source, as_version=4)
+        try:
+            student = student_notebook(nb)
+        except ValueError as error:
+            raise ValueError(f"{source}: {error}") from None
+        target = notebooks / source.name
+        _write_atomic(student, target)
+        written.append(target)
+    return written
+
+
+# --------------------------------------------------------------------------- execution
+
+
+def apply_notebook_env(environ: MutableMapping[str, str]) -> None:
+    """Pin :data:`NOTEBOOK_ENV` and drop :data:`NOTEBOOK_ENV_UNSET` in ``environ``, in place."""
+    for name in NOTEBOOK_ENV_UNSET:
+        environ.pop(name, None)
+    environ.update(NOTEBOOK_ENV)
+
+
+def notebook_env() -> dict[str, str]:
+    """The environment notebook kernels run in: this process's, with the course's pins applied."""
+    env = dict(os.environ)
+    apply_notebook_env(env)
+    return env
+
+
+def execute_notebook(path: str | Path, timeout_s: int = 600) -> None:
+    """Run the notebook at ``path`` top to bottom and store its outputs in place.
+
+    Runs like ``pytest --nbval`` will: kernel ``python3``, the notebook's folder as working
+    directory, :func:`notebook_env`. Execution counts are kept (nbval skips cells without one);
+    per-cell timestamps are dropped. The file is replaced atomically, and left as it was when a
+    cell fails (``nbclient.exceptions.CellExecutionError``) or times out.
+    """
+    from nbclient import NotebookClient  # imported here: only this function needs a kernel
+
+    path = Path(path)
+    nb = nbformat.read(path, as_version=4)
+    client = NotebookClient(
+        nb,
+        timeout=timeout_s,
+        kernel_name="python3",
+        record_timing=False,
+        resources={"metadata": {"path": str(path.parent.resolve())}},
+    )
+    client.execute(env=notebook_env())
+    for cell in nb.cells:
+        cell.metadata.pop("execution", None)
+    _write_atomic(nb, path)
+
+
+# --------------------------------------------------------------------------- sync check
+
+
+def sync_check(
+    solutions_dir: str | Path = "solutions", notebooks_dir: str | Path = "notebooks"
+) -> list[str]:
+    """List how ``notebooks/`` differs from what ``solutions/`` would generate; ``[]`` if in sync.
+
+    Reports a missing student notebook, a student notebook without a solution, and cells whose
+    type, code source (compared with :func:`strip_solutions`) or markdown differ. Outputs and
+    metadata are not compared.
+    """
+    solutions, notebooks = Path(solutions_dir), Path(notebooks_dir)
+    problems: list[str] = []
+    for source in _notebooks_in(solutions):
+        target = notebooks / source.name
+        if not target.exists():
+            problems.append(f"{target}: missing (generate it from {source})")
+            continue
+        try:
+            expected = student_notebook(nbformat.read(source, as_version=4))
+        except ValueError as error:
+            problems.append(f"{source}: {error}")
+            continue
+        try:
+            actual = nbformat.read(target, as_version=4)
+        except Exception as error:  # not JSON, not a notebook, …
+            problems.append(f"{target}: unreadable ({type(error).__name__}: {error})")
+            continue
+        problems.extend(_cell_differences(expected, actual, target))
+    solution_names = {path.name for path in _notebooks_in(solutions)}
+    for target in _notebooks_in(notebooks):
+        if target.name not in solution_names:
+            problems.append(f"{target}: has no instructor notebook in {solutions}")
+    return problems
+
+
+def _cell_differences(expected: NotebookNode, actual: NotebookNode, target: Path) -> list[str]:
+    """Differences in cell types and sources between two notebooks."""
+    if len(expected.cells) != len(actual.cells):
+        return [f"{target}: {len(actual.cells)} cells, expected {len(expected.cells)}"]
+    problems = []
+    for index, (want, got) in enumerate(zip(expected.cells, actual.cells)):
+        if want.cell_type != got.cell_type:
+            problems.append(f"{target}: cell {index} is {got.cell_type}, expected {want.cell_type}")
+        elif want.source != got.source:
+            what = "code" if want.cell_type == "code" else want.cell_type
+            problems.append(f"{target}: cell {index} {what} differs from the solutions notebook")
+    return problems
+
+
+# --------------------------------------------------------------------------- runtime helper
+
+R = TypeVar("R")
+
+
+def exercise(student_fn: Callable[..., R], reference_fn: Callable[..., R]) -> Callable[..., R]:
+    """Wrap a student's exercise function so the notebook runs whether or not it is answered.
+
+    The first call tries ``student_fn``. If it raises ``NotImplementedError``, one line is printed,
+    ``Exercise not answered yet (<hint>) — using labkit's reference <module.name>.``, and
+    ``reference_fn`` answers this call and every later one. Otherwise ``student_fn`` is used.
+    Any other exception from ``student_fn`` propagates: a wrong answer should be seen.
+    """
+    use_reference = False
+    reference_name = f"{reference_fn.__module__}.{reference_fn.__qualname__}"
+
+    @functools.wraps(student_fn)
+    def call(*args: Any, **kwargs: Any) -> R:
+        nonlocal use_reference
+        if not use_reference:
+            try:
+                return student_fn(*args, **kwargs)
+            except NotImplementedError as error:
+                use_reference = True
+                hint = str(error).removeprefix("Exercise not answered yet:").strip()
+                shown = f" ({hint})" if hint else ""
+                print(f"Exercise not answered yet{shown} — using labkit's reference {reference_name}.")
+        return reference_fn(*args, **kwargs)
+
+    return call
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m labkit notebooks``: write the student notebooks, optionally execute all."""
+    parser = argparse.ArgumentParser(
+        prog="python -m labkit notebooks",
+        description="Generate notebooks/ from solutions/ (solutions stripped) and, with "
+        "--execute, run the solutions and then the student notebooks to store their outputs.",
+    )
+    parser.add_argument("--execute", action="store_true",
+                        help="execute solutions, then student notebooks, storing outputs")
+    parser.add_argument("--only", metavar="NN",
+                        help="only notebooks whose name starts with this, e.g. 01")
+    parser.add_argument("--solutions", default="solutions", help="default: %(default)s")
+    parser.add_argument("--notebooks", default="notebooks", help="default: %(default)s")
+    parser.add_argument("--timeout", type=int, default=600, metavar="S",
+                        help="per-cell timeout in seconds (default: %(default)s)")
+    args = parser.parse_args(argv)
+
+    try:
+        written = write_student_notebooks(args.solutions, args.notebooks, only=args.only)
+        if not written:
+            print(f"no {NOTEBOOK_PATTERN} in {args.solutions}"
+                  + (f" starting with {args.only!r}" if args.only else ""), file=sys.stderr)
+            return 1
+        for path in written:
+            print(f"wrote {path}")
+        if args.execute:
+            solutions = [Path(args.solutions) / path.name for path in written]
+            for path in solutions + written:
+                start = time.monotonic()
+                execute_notebook(path, timeout_s=args.timeout)
+                print(f"executed {path} in {time.monotonic() - start:.0f} s")
+    except (ValueError, FileNotFoundError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    except Exception as error:  # a failing cell: nbclient's message shows the cell and traceback
+        if type(error).__module__.startswith("nbclient"):
+            print(f"error: {error}", file=sys.stderr)
+            return 1
+        raise
+    return 0
