@@ -1,0 +1,311 @@
+"""Tests of labkit.coursekit: student notebooks from solutions, sync check, execution, exercise()."""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import nbformat
+import pytest
+from nbformat.v4 import new_code_cell, new_markdown_cell, new_notebook
+
+from labkit import coursekit
+from labkit.coursekit import (
+    DEFAULT_HINT,
+    exercise,
+    strip_solutions,
+    student_notebook,
+    sync_check,
+    write_student_notebooks,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+
+SOLVED = """\
+def area(w, h):
+    \"\"\"Area of a w x h rectangle.\"\"\"
+    ### BEGIN SOLUTION
+    ### HINT: multiply the two sides
+    return w * h
+    ### END SOLUTION
+
+assert area(2, 3) == 6
+### BEGIN HIDDEN TESTS
+assert area(0, 3) == 0
+### END HIDDEN TESTS"""
+
+
+# --------------------------------------------------------------------------- strip_solutions
+
+
+def test_strip_keeps_indentation_and_uses_the_hint() -> None:
+    assert strip_solutions(SOLVED) == """\
+def area(w, h):
+    \"\"\"Area of a w x h rectangle.\"\"\"
+    # YOUR CODE HERE
+    raise NotImplementedError("multiply the two sides")
+
+assert area(2, 3) == 6"""
+
+
+def test_strip_without_hint_uses_the_default() -> None:
+    source = "x = 1\n### BEGIN SOLUTION\ny = 2\n### END SOLUTION\nprint(x)\n"
+    assert strip_solutions(source) == (
+        f'x = 1\n# YOUR CODE HERE\nraise NotImplementedError("{DEFAULT_HINT}")\nprint(x)\n'
+    )
+
+
+def test_strip_leaves_unmarked_code_alone() -> None:
+    source = "import numpy as np\n# BEGIN SOLUTION is only a marker on its own line\n"
+    assert strip_solutions(source) == source
+
+
+def test_stripped_code_raises_the_hint() -> None:
+    namespace: dict = {}
+    exec(strip_solutions(SOLVED.split("\n\n")[0]), namespace)
+    with pytest.raises(NotImplementedError, match="multiply the two sides"):
+        namespace["area"](2, 3)
+
+
+def test_hint_with_quotes_is_a_valid_literal() -> None:
+    source = '### BEGIN SOLUTION\n### HINT: use "np.sum" \\ axis=0\n### END SOLUTION'
+    with pytest.raises(NotImplementedError, match=re.escape('use "np.sum" \\ axis=0')):
+        exec(strip_solutions(source), {})
+
+
+@pytest.mark.parametrize(
+    ("source", "message"),
+    [
+        ("a\n### BEGIN SOLUTION\n### BEGIN SOLUTION\n### END SOLUTION", r"line 3: .*nested"),
+        ("### BEGIN SOLUTION\n### BEGIN HIDDEN TESTS\n", r"line 2: .*nested"),
+        ("a\nb\n    ### BEGIN SOLUTION\nc", r"line 3: .*never closed"),
+        ("### BEGIN HIDDEN TESTS\nassert True", r"line 1: .*never closed"),
+        ("a\n### END SOLUTION", r"line 2: .*without a matching BEGIN"),
+        ("### BEGIN SOLUTION\n### END HIDDEN TESTS", r"line 2: .*without a matching BEGIN"),
+    ],
+)
+def test_bad_markers_name_the_line(source: str, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        strip_solutions(source)
+
+
+# --------------------------------------------------------------------------- notebooks
+
+
+def solutions_notebook() -> nbformat.NotebookNode:
+    """A tiny executed-looking instructor notebook."""
+    code = new_code_cell(SOLVED, execution_count=1, outputs=[
+        nbformat.v4.new_output("stream", name="stdout", text="6\n")])
+    code.metadata["execution"] = {"iopub.execute_input": "2024-01-01T00:00:00Z"}
+    return new_notebook(cells=[new_markdown_cell("# Areas"), code])
+
+
+def test_student_notebook_strips_and_clears() -> None:
+    nb = solutions_notebook()
+    student = student_notebook(nb)
+    markdown, code = student.cells
+    assert markdown.source == "# Areas"
+    assert "return w * h" not in code.source and "# YOUR CODE HERE" in code.source
+    assert "HIDDEN" not in code.source
+    assert code.outputs == [] and code.execution_count is None
+    assert "execution" not in code.metadata
+    assert nb.cells[1].source == SOLVED and nb.cells[1].outputs  # the original is untouched
+    nbformat.validate(student)
+
+
+def test_student_notebook_error_names_the_cell() -> None:
+    nb = new_notebook(cells=[new_code_cell("ok = 1"), new_code_cell("### END SOLUTION")])
+    with pytest.raises(ValueError, match="code cell 1: line 1"):
+        student_notebook(nb)
+
+
+def make_course(tmp_path: Path) -> tuple[Path, Path]:
+    solutions, notebooks = tmp_path / "solutions", tmp_path / "notebooks"
+    solutions.mkdir()
+    nbformat.write(solutions_notebook(), solutions / "01_areas.ipynb")
+    nbformat.write(new_notebook(cells=[new_code_cell("print(2)")]), solutions / "02_more.ipynb")
+    (solutions / "scratch.ipynb").write_text("not a course notebook")
+    return solutions, notebooks
+
+
+def test_write_student_notebooks(tmp_path: Path) -> None:
+    solutions, notebooks = make_course(tmp_path)
+    written = write_student_notebooks(solutions, notebooks)
+    assert written == [notebooks / "01_areas.ipynb", notebooks / "02_more.ipynb"]
+    assert sorted(p.name for p in notebooks.iterdir()) == ["01_areas.ipynb", "02_more.ipynb"]
+    student = nbformat.read(written[0], as_version=4)
+    assert student.cells[1].source == strip_solutions(SOLVED)
+    # Rewriting replaces the file and leaves no temporary file behind.
+    assert write_student_notebooks(solutions, notebooks, only="02") == [written[1]]
+    assert sorted(p.name for p in notebooks.iterdir()) == ["01_areas.ipynb", "02_more.ipynb"]
+    assert written[0].stat().st_mode & 0o044  # readable by others, like a normal file
+
+
+def test_write_failure_keeps_the_old_file(tmp_path: Path) -> None:
+    solutions, notebooks = make_course(tmp_path)
+    write_student_notebooks(solutions, notebooks)
+    before = (notebooks / "01_areas.ipynb").read_text()
+    bad = nbformat.read(solutions / "01_areas.ipynb", as_version=4)
+    bad.cells[1].source += "\n### BEGIN SOLUTION"
+    nbformat.write(bad, solutions / "01_areas.ipynb")
+    with pytest.raises(ValueError, match="01_areas.ipynb: code cell 1: line 12"):
+        write_student_notebooks(solutions, notebooks)
+    assert (notebooks / "01_areas.ipynb").read_text() == before
+    assert sorted(p.name for p in notebooks.iterdir()) == ["01_areas.ipynb", "02_more.ipynb"]
+
+
+def test_sync_check_detects_drift(tmp_path: Path) -> None:
+    solutions, notebooks = make_course(tmp_path)
+    assert any("01_areas.ipynb: missing" in p for p in sync_check(solutions, notebooks))
+    write_student_notebooks(solutions, notebooks)
+    assert sync_check(solutions, notebooks) == []
+
+    # Outputs in the student copy are fine; an edited code cell or markdown cell is not.
+    student = nbformat.read(notebooks / "01_areas.ipynb", as_version=4)
+    student.cells[1].outputs = [nbformat.v4.new_output("stream", name="stdout", text="x\n")]
+    student.cells[1].execution_count = 1
+    nbformat.write(student, notebooks / "01_areas.ipynb")
+    assert sync_check(solutions, notebooks) == []
+    student.cells[0].source = "# Areas!"
+    student.cells[1].source = SOLVED  # the answer leaked into the student copy
+    nbformat.write(student, notebooks / "01_areas.ipynb")
+    problems = sync_check(solutions, notebooks)
+    assert len(problems) == 2
+    assert "cell 0 markdown differs" in problems[0] and "cell 1 code differs" in problems[1]
+
+    (notebooks / "03_orphan.ipynb").write_text(nbformat.writes(new_notebook()))
+    assert any("03_orphan.ipynb: has no instructor notebook" in p
+               for p in sync_check(solutions, notebooks))
+
+
+def test_notebooks_in_sync() -> None:
+    """notebooks/ is what `python -m labkit notebooks` makes from solutions/."""
+    solutions, notebooks = REPO / "solutions", REPO / "notebooks"
+    missing = [p.name for p in sorted(solutions.glob("*.ipynb"))
+               if not (notebooks / p.name).exists()]
+    assert missing == [], "run `python -m labkit notebooks --execute`"
+    assert sync_check(solutions, notebooks) == [], "run `python -m labkit notebooks --execute`"
+
+
+def test_main_writes_and_reports(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    solutions, notebooks = make_course(tmp_path)
+    argv = ["--solutions", str(solutions), "--notebooks", str(notebooks), "--only", "01"]
+    assert coursekit.main(argv) == 0
+    assert capsys.readouterr().out == f"wrote {notebooks / '01_areas.ipynb'}\n"
+    assert coursekit.main(argv[:-1] + ["09"]) == 1
+    assert "no [0-9][0-9]_*.ipynb" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- exercise()
+
+
+def reference_area(w: float, h: float) -> float:
+    return w * h
+
+
+def test_exercise_falls_back_to_the_reference(capsys: pytest.CaptureFixture[str]) -> None:
+    calls = []
+
+    def area(w: float, h: float) -> float:
+        calls.append((w, h))
+        raise NotImplementedError("multiply the two sides")
+
+    solved = exercise(area, reference_area)
+    assert solved(2, 3) == 6 and solved(w=4, h=5) == 20
+    assert calls == [(2, 3)]  # tried once only
+    assert capsys.readouterr().out == (
+        "Exercise not answered yet (multiply the two sides) — using labkit's reference "
+        "test_coursekit.reference_area.\n"
+    )
+
+
+def test_exercise_default_hint_reads_well(capsys: pytest.CaptureFixture[str]) -> None:
+    namespace: dict = {}
+    exec(strip_solutions("def area(w, h):\n    ### BEGIN SOLUTION\n    ### END SOLUTION"),
+         namespace)
+    assert exercise(namespace["area"], reference_area)(2, 3) == 6
+    assert capsys.readouterr().out == (
+        "Exercise not answered yet (write your code where it says YOUR CODE HERE) — using "
+        "labkit's reference test_coursekit.reference_area.\n"
+    )
+
+
+def test_exercise_uses_an_answer(capsys: pytest.CaptureFixture[str]) -> None:
+    assert exercise(lambda w, h: w * h + 1, reference_area)(2, 3) == 7
+    assert capsys.readouterr().out == ""
+    with pytest.raises(ZeroDivisionError):  # a wrong answer is not hidden
+        exercise(lambda w, h: w / 0, reference_area)(2, 3)
+
+
+# --------------------------------------------------------------------------- sanitizers
+
+
+def test_sanitizers() -> None:
+    from nbval.plugin import get_sanitize_patterns
+
+    patterns = get_sanitize_patterns((REPO / "tests" / "nbval_sanitize.cfg").read_text())
+
+    def sanitize(text: str) -> str:
+        for regex, replace in patterns:
+            text = re.sub(regex, replace, text)
+        return text
+
+    assert sanitize("<Foo object at 0x7f3a2c1d4e50>") == "<Foo object at 0xADDR>"
+    assert sanitize("/tmp/ipykernel_812/3161.py:3: UserWarning") == "<ipykernel-cell>:3: UserWarning"
+    assert sanitize("wrote /work/main/data/a.npz and /home/kim/x") == "wrote <PATH> and <PATH>"
+    assert sanitize("(/root/.cache/hf)") == "(<PATH>)"
+    assert sanitize("https://example.org/home/x") == "https://example.org/home/x"
+    assert sanitize("12.3 s, 0.52 ms, 1.2 it/s, 5s/it") == "<TIME>, <TIME>, <RATE>, <RATE>"
+    assert sanitize("[00:01<00:00]") == "[<CLOCK><<CLOCK>]"
+    assert sanitize("success_rate: 0.87 (87/100), 3 shapes") == "success_rate: 0.87 (87/100), 3 shapes"
+
+
+# --------------------------------------------------------------------------- execution + nbval
+
+VOLATILE = [
+    'import os\nprint(os.environ.get("PYTHONHASHSEED"), os.environ.get("OMP_NUM_THREADS"),'
+    ' os.environ.get("MPLBACKEND"))',
+    "import os\nprint(os.getcwd() == os.path.dirname(os.path.abspath('probe.ipynb')))",
+    "print(object())",
+    "import os, sys\nprint('pid', os.getpid(), file=sys.stderr)",
+]
+
+
+def test_execute_notebook_then_nbval(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Outputs recorded by execute_notebook pass `pytest --nbval` only thanks to conftest.py."""
+    monkeypatch.setenv("MPLBACKEND", "Agg")  # must not leak into the kernel
+    path = tmp_path / "probe.ipynb"
+    nbformat.write(new_notebook(cells=[new_code_cell(s) for s in VOLATILE]), path)
+    coursekit.execute_notebook(path, timeout_s=60)
+
+    nb = nbformat.read(path, as_version=4)
+    assert [c.execution_count for c in nb.cells] == [1, 2, 3, 4]
+    assert all("execution" not in c.metadata for c in nb.cells)
+    assert nb.cells[0].outputs[0].text == "0 2 module://matplotlib_inline.backend_inline\n"
+    assert nb.cells[1].outputs[0].text == "True\n"
+    assert [p.name for p in tmp_path.iterdir()] == ["probe.ipynb"]
+
+    # Run nbval the way .ci/run does, in an environment without the pins.
+    env = {k: v for k, v in os.environ.items() if k not in coursekit.NOTEBOOK_ENV}
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])
+    command = [sys.executable, "-m", "pytest", "--nbval", "probe.ipynb", "-q",
+               "-p", "no:cacheprovider", "--nbval-current-env",
+               f"--nbval-sanitize-with={REPO / 'tests' / 'nbval_sanitize.cfg'}"]
+
+    def nbval() -> subprocess.CompletedProcess[str]:
+        return subprocess.run(command, cwd=tmp_path, env=env, capture_output=True, text=True,
+                              timeout=300)
+
+    without = nbval()
+    assert without.returncode == 1, without.stdout
+    # Cell 0 (the pins) and Cell 3 (stderr: the pid) differ; Cell 2's address is sanitized.
+    assert "2 failed, 2 passed" in without.stdout, without.stdout
+    assert "probe.ipynb::Cell 3" in without.stdout
+
+    shutil.copy(REPO / "conftest.py", tmp_path / "conftest.py")
+    with_conftest = nbval()
+    assert with_conftest.returncode == 0, with_conftest.stdout + with_conftest.stderr
