@@ -1,0 +1,518 @@
+"""Stage 1: the put-A-into-B simulator as a Gymnasium environment.
+
+A UR5 with a suction cup stands at the near edge of a table. Each episode
+places the object to move, the container, and some distractors at random
+non-overlapping poses, and asks for one sentence of the template
+"put the {color} {object} into the {color} {container}".
+
+An action moves the suction tip to a pose (``pos``, ``rot``) by inverse
+kinematics under position control, for at most ``move_step_budget`` physics
+steps (never a wall-clock timeout: the same seed gives the same episode, bit
+for bit, on any machine). With ``release=0`` the cup is on: it grips the first
+item the tip touches and the move stops there. With ``release=1`` the cup is
+off and drops what it holds at the end of the move.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from labkit import catalog
+from labkit.assets import TABLE_X_RANGE_M, TABLE_Y_RANGE_M, AssetLibrary, ShapeInfo, asset_library
+from labkit.catalog import Instruction, Item
+from labkit.kinematics import HOME_JOINTS_RAD, ROBOT_BASE_POSE, inverse_kinematics
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """Silence what pybullet's C code prints (its build banner, URDF warnings)."""
+    try:
+        fd = os.dup(1)
+    except OSError:  # no real stdout (some embedded interpreters)
+        yield
+        return
+    with open(os.devnull, "w") as null:
+        os.dup2(null.fileno(), 1)
+        try:
+            yield
+        finally:
+            with contextlib.suppress(Exception):
+                ctypes.CDLL(None).fflush(None)  # flush C's buffer while it still points at devnull
+            os.dup2(fd, 1)
+            os.close(fd)
+
+
+with _quiet_stdout():
+    import pybullet as p
+
+#: Where actions may put the suction tip (metres, world frame): x, y, z ranges.
+WORKSPACE_M = np.array([[0.25, 0.75], [-0.5, 0.5], [0.0, 0.4]])
+#: Where item centres are placed at reset (inside the workspace, clear of its edges).
+PLACEMENT_ZONE_M = np.array([[0.33, 0.67], [-0.38, 0.38]])
+#: Gap kept between the footprints of two items at reset.
+PLACEMENT_GAP_M = 0.015
+#: Tries of the rejection sampler per item before the layout is declared impossible.
+PLACEMENT_TRY_BUDGET = 200
+MAX_DISTRACTORS = 4
+
+PHYSICS_HZ = 240
+#: Joint speed of the straight-line joint-space motion of a move.
+JOINT_SPEED_RAD_S = 2.0
+#: A move has arrived when every joint is this close to its target.
+JOINT_TOLERANCE_RAD = 2e-3
+JOINT_FORCES_NM = (150.0, 150.0, 150.0, 28.0, 28.0, 28.0)
+SUCTION_MAX_FORCE_N = 50.0
+#: Physics steps that let the scene come to rest after reset and after a release.
+SETTLE_STEPS = 48
+#: An item whose height drops below this has left the table.
+FELL_OFF_Z_M = -0.05
+#: The tip pose is reported reached within these tolerances.
+POS_TOLERANCE_M = 0.005
+
+#: Pointing straight down, PyBullet (x, y, z, w) order: the natural tip orientation.
+DOWN_QUAT_XYZW = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A pinhole camera: where it is, what it looks at, and its vertical field of view."""
+
+    eye_m: tuple[float, float, float]
+    target_m: tuple[float, float, float]
+    up: tuple[float, float, float]
+    fov_deg: float
+    near_m: float = 0.05
+    far_m: float = 4.0
+
+
+#: Top-down, nearly orthographic: high up with a narrow field; the robot is at the image top.
+TOP_CAMERA = Camera(eye_m=(0.5, 0.0, 1.6), target_m=(0.5, 0.0, 0.0), up=(-1.0, 0.0, 0.0), fov_deg=18.0)
+#: Oblique, from the far side of the table looking back at the robot (like Ravens' front camera).
+FRONT_CAMERA = Camera(eye_m=(1.15, 0.0, 0.55), target_m=(0.45, 0.0, 0.03), up=(0.0, 0.0, 1.0), fov_deg=36.0)
+CAMERAS = {"top": TOP_CAMERA, "front": FRONT_CAMERA}
+#: The renderer every image is made with (recorded with datasets: never mix renderers).
+RENDERER = "tiny_renderer"
+
+
+class ActionError(ValueError):
+    """An action the simulator refuses; the message says what is valid."""
+
+
+def placed_inside(
+    obj_pos: np.ndarray, container_pos: np.ndarray, container_quat: np.ndarray, container: ShapeInfo,
+    z_tolerance_m: float = 0.025,
+) -> bool:
+    """Whether an object whose base is at ``obj_pos`` rests inside (or on) a container.
+
+    The object's base point, seen in the container's frame, must lie over the
+    container's inner region and within ``z_tolerance_m`` of the floor there.
+    """
+    rot = np.array(p.getMatrixFromQuaternion(container_quat)).reshape(3, 3)
+    local = rot.T @ (np.asarray(obj_pos) - np.asarray(container_pos))
+    hx, hy = container.inner_half_extent_m
+    return bool(abs(local[0]) <= hx and abs(local[1]) <= hy and abs(local[2] - container.floor_m) <= z_tolerance_m)
+
+
+class PutInEnv(gym.Env):
+    """The "put the {color} {object} into the {color} {container}" task.
+
+    Observation (``Dict``): ``rgb_top``, ``rgb_front`` (uint8 H×W×3),
+    ``seg_top``, ``seg_front`` (uint8 H×W semantic ids, see
+    :func:`labkit.catalog.item_name`), ``ee_state`` ([1, 0] empty, [0, 1] holding).
+    Action (``Dict``): ``pos`` (x, y, z metres, inside :data:`WORKSPACE_M`),
+    ``rot`` (quaternion x, y, z, w; normalized here), ``release`` (0 or 1).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+
+    def __init__(
+        self,
+        n_distractors: int = 1,
+        image_size: tuple[int, int] = (128, 256),
+        action_budget: int = 8,
+        move_step_budget: int = 480,
+        render_mode: str | None = None,
+    ) -> None:
+        if not isinstance(n_distractors, (int, np.integer)) or not 0 <= n_distractors <= MAX_DISTRACTORS:
+            raise ValueError(
+                f"n_distractors must be an integer from 0 to {MAX_DISTRACTORS} "
+                f"(more do not fit on the table beside the object and container), got {n_distractors!r}"
+            )
+        height, width = image_size
+        if not (16 <= height <= 1024 and 16 <= width <= 1024):
+            raise ValueError(f"image_size is (height, width), each 16..1024 pixels, got {image_size!r}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.n_distractors = int(n_distractors)
+        self.image_size = (int(height), int(width))
+        self.action_budget = int(action_budget)
+        self.move_step_budget = int(move_step_budget)
+        self.render_mode = render_mode
+        self.assets: AssetLibrary = asset_library()
+
+        image = spaces.Box(0, 255, (height, width, 3), np.uint8)
+        mask = spaces.Box(0, catalog.NUM_SEMANTIC_IDS - 1, (height, width), np.uint8)
+        self.observation_space = spaces.Dict(
+            {
+                "rgb_top": image,
+                "rgb_front": image,
+                "seg_top": mask,
+                "seg_front": mask,
+                "ee_state": spaces.Box(0.0, 1.0, (2,), np.float32),
+            }
+        )
+        self.action_space = spaces.Dict(
+            {
+                "pos": spaces.Box(WORKSPACE_M[:, 0].astype(np.float32), WORKSPACE_M[:, 1].astype(np.float32), (3,), np.float32),
+                "rot": spaces.Box(-1.0, 1.0, (4,), np.float32),
+                "release": spaces.Discrete(2),
+            }
+        )
+        with _quiet_stdout():
+            self._client = p.connect(p.DIRECT)
+        self._views = {name: self._camera_matrices(cam) for name, cam in CAMERAS.items()}
+        self._robot = -1
+        self._items: dict[Item, int] = {}
+        self._instruction: Instruction | None = None
+        self._last_obs: dict[str, np.ndarray] | None = None
+
+    # ----------------------------------------------------------------- Gymnasium API
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Build a new scene; ``options`` may hold ``instruction`` and ``distractors``."""
+        super().reset(seed=seed)
+        options = dict(options or {})
+        unknown = set(options) - {"instruction", "distractors"}
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; valid: 'instruction', 'distractors'")
+        instruction, distractors = self._choose_task(options)
+        layout = self._sample_layout([instruction.pick, instruction.place, *distractors])
+        self._build_scene(layout)
+        self._instruction = instruction
+        self._action_count = 0
+        self._held: int | None = None
+        self._constraint: int | None = None
+        self._settle()
+        obs = self._observe()
+        return obs, self._info(success=False, failure=None, reached=True, pos_error_m=0.0, steps=0)
+
+    def step(self, action: dict[str, Any]):
+        """Move the tip to ``action['pos'], action['rot']``; release if asked."""
+        if self._instruction is None:
+            raise RuntimeError("call reset() before step()")
+        pos, quat, release = self._validate(action)
+        self._action_count += 1
+        ik = inverse_kinematics(pos, quat, start=self._joint_positions())
+        steps = self._move(ik.joints, suction_on=not release)
+        if release and self._held is not None:
+            p.removeConstraint(self._constraint, physicsClientId=self._client)
+            self._held, self._constraint = None, None
+        if release:
+            self._settle()
+            steps += SETTLE_STEPS
+        tip = np.array(p.getLinkState(self._robot, self._tip_link, physicsClientId=self._client)[4])
+        pos_error = float(np.linalg.norm(tip - pos))
+        failure = self._left_table()
+        success = failure is None and self.is_success()
+        terminated = success or failure is not None
+        truncated = not terminated and self._action_count >= self.action_budget
+        obs = self._observe()
+        info = self._info(success, failure, reached=pos_error <= POS_TOLERANCE_M or self._held is not None,
+                          pos_error_m=pos_error, steps=steps)
+        return obs, float(success), terminated, truncated, info
+
+    def render(self) -> np.ndarray | None:
+        """The front view of the latest observation (``render_mode="rgb_array"``)."""
+        if self.render_mode != "rgb_array" or self._last_obs is None:
+            return None
+        return self._last_obs["rgb_front"].copy()
+
+    def close(self) -> None:
+        """Disconnect the physics client (safe to call twice)."""
+        if getattr(self, "_client", None) is not None:
+            with contextlib.suppress(Exception):
+                p.disconnect(physicsClientId=self._client)
+            self._client = None
+        super().close()
+
+    # ----------------------------------------------------------------- ground truth
+
+    @property
+    def instruction(self) -> Instruction:
+        """The current episode's parsed instruction."""
+        if self._instruction is None:
+            raise RuntimeError("call reset() first")
+        return self._instruction
+
+    def item_pose(self, item: Item) -> tuple[np.ndarray, np.ndarray]:
+        """World position and (x, y, z, w) orientation of an item's base."""
+        pos, quat = p.getBasePositionAndOrientation(self._items[tuple(item)], physicsClientId=self._client)
+        return np.array(pos), np.array(quat)
+
+    def shape_info(self, item: Item) -> ShapeInfo:
+        """Geometry facts of an item's shape (footprint, height, grasp point…)."""
+        return self.assets.shapes[item[1]]
+
+    @property
+    def items(self) -> tuple[Item, ...]:
+        """The items in the scene: the object, the container, then the distractors."""
+        return tuple(self._items)
+
+    @property
+    def holding(self) -> Item | None:
+        """The item the suction cup holds, if any."""
+        for item, body in self._items.items():
+            if body == self._held:
+                return item
+        return None
+
+    def is_success(self) -> bool:
+        """``f_eval``: the named object rests released inside the named container."""
+        pick, place = self.instruction.pick, self.instruction.place
+        if self.holding == pick:
+            return False
+        obj_pos, _ = self.item_pose(pick)
+        box_pos, box_quat = self.item_pose(place)
+        return placed_inside(obj_pos, box_pos, box_quat, self.shape_info(place))
+
+    def grasp_point(self, item: Item) -> np.ndarray:
+        """World point on the item's top face where suction finds material."""
+        pos, quat = self.item_pose(item)
+        info = self.shape_info(item)
+        rot = np.array(p.getMatrixFromQuaternion(quat)).reshape(3, 3)
+        return pos + rot @ np.array([*info.grasp_offset_m, info.height_m])
+
+    def drop_point(self, container: Item, held: Item, clearance_m: float = 0.02) -> np.ndarray:
+        """Where the tip releases ``held`` so it falls ``clearance_m`` onto the container's floor."""
+        pos, _ = self.item_pose(container)
+        return pos + np.array([0.0, 0.0, self.shape_info(container).floor_m + self.shape_info(held).height_m + clearance_m])
+
+    def tip_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """World position and orientation of the suction tip."""
+        state = p.getLinkState(self._robot, self._tip_link, physicsClientId=self._client)
+        return np.array(state[4]), np.array(state[5])
+
+    # ----------------------------------------------------------------- scene
+
+    def _choose_task(self, options: dict[str, Any]) -> tuple[Instruction, list[Item]]:
+        rng = self.np_random
+        if "instruction" in options:
+            instruction = catalog.parse_instruction(options["instruction"])
+        else:
+            objects = [i for i in catalog.ITEMS if not catalog.is_container(i)]
+            containers = [i for i in catalog.ITEMS if catalog.is_container(i)]
+            instruction = Instruction(
+                pick=objects[rng.integers(len(objects))], place=containers[rng.integers(len(containers))]
+            )
+        taken = [instruction.pick, instruction.place]
+        if "distractors" in options:
+            distractors = [self._parse_item(name) for name in options["distractors"]]
+            if len(distractors) > MAX_DISTRACTORS:
+                raise ValueError(f"at most {MAX_DISTRACTORS} distractors fit on the table, got {len(distractors)}")
+            for item in distractors:
+                if item in taken:
+                    raise ValueError(f"{' '.join(item)!r} is named twice: each item appears at most once in a scene")
+                taken.append(item)
+        else:
+            pool = [i for i in catalog.ITEMS if i not in taken]
+            picks = rng.choice(len(pool), size=self.n_distractors, replace=False)
+            distractors = [pool[k] for k in sorted(picks)]
+        return instruction, distractors
+
+    @staticmethod
+    def _parse_item(name: str) -> Item:
+        for item in catalog.ITEMS:
+            if name.strip().lower() == f"{item[0]} {item[1]}".lower():
+                return item
+        raise ValueError(
+            f"unknown item {name!r}; an item is '<color> <shape>' from labkit.catalog.ITEMS, e.g. 'yellow bowl'"
+        )
+
+    def _sample_layout(self, items: list[Item]) -> list[tuple[Item, float, float, float]]:
+        """Rejection-sample non-overlapping (x, y, yaw) for each item, largest first."""
+        rng = self.np_random
+        order = sorted(range(len(items)), key=lambda k: -self.assets.shapes[items[k][1]].radius_m)
+        placed: list[tuple[Item, float, float, float]] = [None] * len(items)  # type: ignore[list-item]
+        for k in order:
+            radius = self.assets.shapes[items[k][1]].radius_m
+            for _ in range(PLACEMENT_TRY_BUDGET):
+                x, y = rng.uniform(PLACEMENT_ZONE_M[:, 0], PLACEMENT_ZONE_M[:, 1])
+                clear = all(
+                    np.hypot(x - q[1], y - q[2]) >= radius + self.assets.shapes[q[0][1]].radius_m + PLACEMENT_GAP_M
+                    for q in placed if q is not None
+                )
+                if clear:
+                    placed[k] = (items[k], float(x), float(y), float(rng.uniform(-np.pi, np.pi)))
+                    break
+            else:
+                raise RuntimeError(
+                    f"could not place {len(items)} items without overlap in {PLACEMENT_TRY_BUDGET} tries each; "
+                    f"use fewer distractors"
+                )
+        return placed
+
+    def _build_scene(self, layout: list[tuple[Item, float, float, float]]) -> None:
+        c = self._client
+        p.resetSimulation(physicsClientId=c)
+        p.setPhysicsEngineParameter(
+            fixedTimeStep=1.0 / PHYSICS_HZ, deterministicOverlappingPairs=1, numSolverIterations=50, physicsClientId=c
+        )
+        p.setGravity(0, 0, -9.81, physicsClientId=c)
+        with _quiet_stdout():
+            p.loadURDF(str(self.assets.table_urdf), useFixedBase=True, physicsClientId=c)
+            base_quat = p.getQuaternionFromEuler([0, 0, np.arctan2(ROBOT_BASE_POSE[1, 0], ROBOT_BASE_POSE[0, 0])])
+            self._robot = p.loadURDF(str(self.assets.robot_urdf), ROBOT_BASE_POSE[:3, 3], base_quat,
+                                     useFixedBase=True, physicsClientId=c)
+            self._items = {}
+            for item, x, y, yaw in layout:
+                quat = p.getQuaternionFromEuler([0, 0, yaw])
+                self._items[item] = p.loadURDF(str(self.assets.item_urdf(*item)), [x, y, 0.0], quat, physicsClientId=c)
+        self._tip_link = p.getNumJoints(self._robot, physicsClientId=c) - 1
+        for j, q in enumerate(HOME_JOINTS_RAD):
+            p.resetJointState(self._robot, j, q, physicsClientId=c)
+        self._set_joint_targets(HOME_JOINTS_RAD)
+        # segmentation: pybullet body id -> semantic id (background 0 stays for the table and the void)
+        lut = np.zeros(max(self._items.values()) + 2, dtype=np.uint8)
+        lut[self._robot + 1] = catalog.ROBOT_ID
+        for item, body in self._items.items():
+            lut[body + 1] = catalog.semantic_id(item)
+        self._seg_lut = lut
+
+    def _set_joint_targets(self, joints: np.ndarray) -> None:
+        p.setJointMotorControlArray(
+            self._robot, list(range(6)), p.POSITION_CONTROL, targetPositions=list(joints),
+            forces=list(JOINT_FORCES_NM), physicsClientId=self._client,
+        )
+
+    def _joint_positions(self) -> np.ndarray:
+        return np.array([s[0] for s in p.getJointStates(self._robot, range(6), physicsClientId=self._client)])
+
+    def _settle(self) -> None:
+        for _ in range(SETTLE_STEPS):
+            p.stepSimulation(physicsClientId=self._client)
+
+    def _move(self, target: np.ndarray, suction_on: bool) -> int:
+        """Straight line in joint space at :data:`JOINT_SPEED_RAD_S`; returns physics steps used."""
+        start = self._joint_positions()
+        ramp_steps = max(1, int(np.ceil(np.max(np.abs(target - start)) / JOINT_SPEED_RAD_S * PHYSICS_HZ)))
+        for step in range(1, self.move_step_budget + 1):
+            self._set_joint_targets(start + (target - start) * min(1.0, step / ramp_steps))
+            p.stepSimulation(physicsClientId=self._client)
+            if suction_on and self._held is None and self._grip():
+                self._set_joint_targets(self._joint_positions())
+                return step
+            if step >= ramp_steps and np.max(np.abs(self._joint_positions() - target)) < JOINT_TOLERANCE_RAD:
+                return step
+        return self.move_step_budget
+
+    def _grip(self) -> bool:
+        """Attach the item the tip touches deepest (a fixed constraint), if any."""
+        bodies = set(self._items.values())
+        contacts = [
+            (pt[8], pt[2]) for pt in p.getContactPoints(bodyA=self._robot, linkIndexA=self._tip_link,
+                                                         physicsClientId=self._client)
+            if pt[2] in bodies
+        ]
+        if not contacts:
+            return False
+        _, body = min(contacts)  # smallest signed distance = deepest contact; ties by body id
+        c = self._client
+        tip_pos, tip_quat = p.getLinkState(self._robot, self._tip_link, physicsClientId=c)[4:6]
+        body_pos, body_quat = p.getBasePositionAndOrientation(body, physicsClientId=c)
+        inv_pos, inv_quat = p.invertTransform(tip_pos, tip_quat)
+        rel_pos, rel_quat = p.multiplyTransforms(inv_pos, inv_quat, body_pos, body_quat)
+        self._constraint = p.createConstraint(
+            self._robot, self._tip_link, body, -1, p.JOINT_FIXED, (0, 0, 0), rel_pos, (0, 0, 0), rel_quat,
+            physicsClientId=c,
+        )
+        p.changeConstraint(self._constraint, maxForce=SUCTION_MAX_FORCE_N, physicsClientId=c)
+        self._held = body
+        return True
+
+    def _left_table(self) -> str | None:
+        for item, body in self._items.items():
+            (x, y, z), _ = p.getBasePositionAndOrientation(body, physicsClientId=self._client)
+            off_edge = not (TABLE_X_RANGE_M[0] <= x <= TABLE_X_RANGE_M[1] and TABLE_Y_RANGE_M[0] <= y <= TABLE_Y_RANGE_M[1])
+            if z < FELL_OFF_Z_M or (off_edge and z < 0.0):
+                return f"the {item[0]} {item[1]} left the table"
+        return None
+
+    # ----------------------------------------------------------------- observation
+
+    def _camera_matrices(self, cam: Camera) -> tuple[list[float], list[float]]:
+        height, width = self.image_size
+        view = p.computeViewMatrix(cam.eye_m, cam.target_m, cam.up, physicsClientId=self._client)
+        proj = p.computeProjectionMatrixFOV(cam.fov_deg, width / height, cam.near_m, cam.far_m, physicsClientId=self._client)
+        return view, proj
+
+    def render_view(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """RGB (uint8 H×W×3) and semantic mask (uint8 H×W) from camera ``name``."""
+        height, width = self.image_size
+        view, proj = self._views[name]
+        _, _, rgba, _, seg = p.getCameraImage(
+            width, height, view, proj, shadow=0, lightDirection=(0.4, -0.3, 1.0),
+            renderer=p.ER_TINY_RENDERER, physicsClientId=self._client,
+        )
+        rgb = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3].copy()
+        seg = np.asarray(seg).reshape(height, width)
+        return rgb, self._seg_lut[np.clip(seg + 1, 0, len(self._seg_lut) - 1)]
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        obs: dict[str, np.ndarray] = {}
+        for name in ("top", "front"):
+            obs[f"rgb_{name}"], obs[f"seg_{name}"] = self.render_view(name)
+        obs["ee_state"] = np.array([0.0, 1.0] if self._held is not None else [1.0, 0.0], dtype=np.float32)
+        self._last_obs = obs
+        return obs
+
+    def _info(self, success: bool, failure: str | None, reached: bool, pos_error_m: float, steps: int) -> dict[str, Any]:
+        return {
+            "instruction": self.instruction.text,
+            "success": bool(success),
+            "failure": failure,
+            "holding": None if self.holding is None else " ".join(self.holding),
+            "reached": bool(reached),
+            "pos_error_m": float(pos_error_m),
+            "physics_steps": int(steps),
+            "actions": int(self._action_count),
+        }
+
+    # ----------------------------------------------------------------- validation
+
+    def _validate(self, action: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, bool]:
+        if not isinstance(action, dict) or set(action) != {"pos", "rot", "release"}:
+            got = sorted(action) if isinstance(action, dict) else type(action).__name__
+            raise ActionError(f"an action is a dict with keys 'pos', 'rot', 'release'; got {got}")
+        pos = self._vector(action["pos"], 3, "pos")
+        low, high = WORKSPACE_M[:, 0], WORKSPACE_M[:, 1]
+        if np.any(pos < low - 1e-6) or np.any(pos > high + 1e-6):
+            ranges = ", ".join(f"{a} in [{lo:g}, {hi:g}]" for a, lo, hi in zip("xyz", low, high))
+            raise ActionError(f"pos {np.round(pos, 4).tolist()} is outside the workspace ({ranges} metres)")
+        quat = self._vector(action["rot"], 4, "rot")
+        norm = float(np.linalg.norm(quat))
+        if norm < 1e-6:
+            raise ActionError("rot is a zero quaternion; give (x, y, z, w) with a non-zero norm, e.g. (1, 0, 0, 0)")
+        release = np.asarray(action["release"])
+        if release.size != 1 or release.reshape(()).item() not in (0, 1):
+            raise ActionError(f"release must be 0 (keep the cup on) or 1 (drop what it holds), got {action['release']!r}")
+        return np.clip(pos, low, high), quat / norm, bool(release.reshape(()).item())
+
+    @staticmethod
+    def _vector(value: Any, size: int, name: str) -> np.ndarray:
+        try:
+            vec = np.asarray(value, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            raise ActionError(f"{name} must be {size} numbers, got {value!r}") from None
+        if vec.size != size:
+            raise ActionError(f"{name} must be {size} numbers, got {vec.size}")
+        if not np.all(np.isfinite(vec)):
+            raise ActionError(f"{name} must be finite, got {vec.tolist()}")
+        return vec
