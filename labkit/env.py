@@ -16,7 +16,6 @@ off and drops what it holds at the end of the move.
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -32,25 +31,23 @@ from labkit.kinematics import HOME_JOINTS_RAD, ROBOT_BASE_POSE, inverse_kinemati
 
 
 @contextlib.contextmanager
-def _quiet_stdout():
-    """Silence what pybullet's C code prints (its build banner, URDF warnings)."""
+def _quiet_stderr():
+    """Silence what pybullet's C code writes to stderr on import (its build banner)."""
     try:
-        fd = os.dup(1)
-    except OSError:  # no real stdout (some embedded interpreters)
+        fd = os.dup(2)
+    except OSError:  # no real stderr (some embedded interpreters)
         yield
         return
     with open(os.devnull, "w") as null:
-        os.dup2(null.fileno(), 1)
+        os.dup2(null.fileno(), 2)
         try:
             yield
         finally:
-            with contextlib.suppress(Exception):
-                ctypes.CDLL(None).fflush(None)  # flush C's buffer while it still points at devnull
-            os.dup2(fd, 1)
+            os.dup2(fd, 2)
             os.close(fd)
 
 
-with _quiet_stdout():
+with _quiet_stderr():
     import pybullet as p
 
 #: Where actions may put the suction tip (metres, world frame): x, y, z ranges.
@@ -176,8 +173,7 @@ class PutInEnv(gym.Env):
                 "release": spaces.Discrete(2),
             }
         )
-        with _quiet_stdout():
-            self._client = p.connect(p.DIRECT)
+        self._client = p.connect(p.DIRECT)
         self._views = {name: self._camera_matrices(cam) for name, cam in CAMERAS.items()}
         self._robot = -1
         self._items: dict[Item, int] = {}
@@ -366,15 +362,14 @@ class PutInEnv(gym.Env):
             fixedTimeStep=1.0 / PHYSICS_HZ, deterministicOverlappingPairs=1, numSolverIterations=50, physicsClientId=c
         )
         p.setGravity(0, 0, -9.81, physicsClientId=c)
-        with _quiet_stdout():
-            p.loadURDF(str(self.assets.table_urdf), useFixedBase=True, physicsClientId=c)
-            base_quat = p.getQuaternionFromEuler([0, 0, np.arctan2(ROBOT_BASE_POSE[1, 0], ROBOT_BASE_POSE[0, 0])])
-            self._robot = p.loadURDF(str(self.assets.robot_urdf), ROBOT_BASE_POSE[:3, 3], base_quat,
-                                     useFixedBase=True, physicsClientId=c)
-            self._items = {}
-            for item, x, y, yaw in layout:
-                quat = p.getQuaternionFromEuler([0, 0, yaw])
-                self._items[item] = p.loadURDF(str(self.assets.item_urdf(*item)), [x, y, 0.0], quat, physicsClientId=c)
+        p.loadURDF(str(self.assets.table_urdf), useFixedBase=True, physicsClientId=c)
+        base_quat = p.getQuaternionFromEuler([0, 0, np.arctan2(ROBOT_BASE_POSE[1, 0], ROBOT_BASE_POSE[0, 0])])
+        self._robot = p.loadURDF(str(self.assets.robot_urdf), ROBOT_BASE_POSE[:3, 3], base_quat,
+                                 useFixedBase=True, physicsClientId=c)
+        self._items = {}
+        for item, x, y, yaw in layout:
+            quat = p.getQuaternionFromEuler([0, 0, yaw])
+            self._items[item] = p.loadURDF(str(self.assets.item_urdf(*item)), [x, y, 0.0], quat, physicsClientId=c)
         self._tip_link = p.getNumJoints(self._robot, physicsClientId=c) - 1
         for j, q in enumerate(HOME_JOINTS_RAD):
             p.resetJointState(self._robot, j, q, physicsClientId=c)

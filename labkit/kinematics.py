@@ -24,8 +24,14 @@ UR5_DH: tuple[tuple[float, float, float], ...] = (
 )
 #: Flange to the suction tip's contact point, along the flange's z axis.
 SUCTION_TOOL_LENGTH_M = 0.08
-#: The UR5's joint limits: every joint turns ±2π.
-JOINT_LIMITS_RAD = np.array([[-2 * np.pi, 2 * np.pi]] * 6)
+#: Joint ranges the IK may use. The UR5 turns every joint ±2π; these narrower
+#: ranges keep one branch (shoulder above the base, elbow up, wrist down), so
+#: nearby targets get nearby joints and no move sweeps the arm through the table.
+JOINT_LIMITS_RAD = np.array(
+    [[-np.pi, np.pi], [-np.pi, 0.0], [0.0, np.pi], [-1.5 * np.pi, 0.5 * np.pi], [-np.pi, 0.0], [-2 * np.pi, 2 * np.pi]]
+)
+#: Largest joint change of one IK iteration: small steps stay in one basin.
+IK_MAX_STEP_RAD = 0.2
 #: The rest configuration: elbow up, the tip pointing straight down at (0.2, 0, 0.45) m,
 #: just behind the top camera's view so the arm hides little of the scene at reset.
 HOME_JOINTS_RAD = np.array([-0.184, -0.717, 0.553, -0.336, -0.5, -0.684]) * np.pi
@@ -122,6 +128,7 @@ def _solve(pos, target_rot, start, iteration_budget, pos_tolerance_m, rot_tolera
             break
         jacobian = _jacobian(joints)
         step = jacobian.T @ np.linalg.solve(jacobian @ jacobian.T + damping**2 * np.eye(6), error)
+        step *= min(1.0, IK_MAX_STEP_RAD / max(np.max(np.abs(step)), 1e-12))
         joints = np.clip(joints + step, JOINT_LIMITS_RAD[:, 0], JOINT_LIMITS_RAD[:, 1])
     pose = forward_kinematics(joints)
     return IKResult(

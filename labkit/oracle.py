@@ -1,0 +1,115 @@
+"""Stage 2: the scripted expert that demonstrations come from (paper §4).
+
+The oracle cheats on purpose: it reads the true poses of the items from the
+simulator, then emits exactly the action type the learned policy will emit.
+Four actions make an episode (five observations):
+
+1. above the object's grasp point,
+2. down onto it (the cup grips on contact and the move stops there),
+3. above the container,
+4. down into the container, releasing.
+
+Gaussian noise on every waypoint makes it stochastic, as the paper's oracle is,
+so demonstrations cover a little more than one exact path.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from labkit.env import PutInEnv
+
+#: Height above the grasp and drop points of the approach waypoints.
+APPROACH_HEIGHT_M = 0.1
+#: How far below the grasp point the descent aims (contact stops it earlier).
+PRESS_DEPTH_M = 0.015
+#: Standard deviation of the noise on waypoint x and y, and on z.
+XY_NOISE_M = 0.003
+Z_NOISE_M = 0.003
+#: Standard deviation of the yaw noise on the (otherwise straight down) tip orientation.
+YAW_NOISE_RAD = 0.05
+ACTIONS_PER_EPISODE = 4
+
+
+def yaw_quat(yaw_rad: float) -> np.ndarray:
+    """The tip pointing straight down, turned ``yaw_rad`` about the vertical (x, y, z, w)."""
+    # a turn about world z composed with the half turn about x that points the tip down
+    return np.array([np.cos(yaw_rad / 2.0), np.sin(yaw_rad / 2.0), 0.0, 0.0])
+
+
+class Oracle:
+    """A stochastic scripted expert for :class:`labkit.PutInEnv`.
+
+    ``act(obs, info)`` returns the next action of the four-step script; the
+    step is read from ``info["actions"]`` (the env counts actions), so one
+    oracle can follow any number of episodes. ``seed`` fixes its noise.
+    """
+
+    def __init__(self, env: gym.Env, seed: int | None = None) -> None:
+        self.env: PutInEnv = env.unwrapped  # type: ignore[assignment]
+        if not isinstance(self.env, PutInEnv):
+            raise TypeError(f"the oracle drives a labkit PutInEnv, got {type(self.env).__name__}")
+        self.rng = np.random.default_rng(seed)
+
+    def _noisy(self, point: np.ndarray) -> np.ndarray:
+        noise = self.rng.normal(0.0, [XY_NOISE_M, XY_NOISE_M, Z_NOISE_M])
+        return point + noise
+
+    def act(self, obs: dict[str, np.ndarray] | None = None, info: dict[str, Any] | None = None) -> dict[str, Any]:
+        """The next action: ``{"pos", "rot", "release"}`` for the current episode."""
+        env = self.env
+        step = env._action_count if info is None else int(info["actions"])
+        pick, place = env.instruction.pick, env.instruction.place
+        up = np.array([0.0, 0.0, APPROACH_HEIGHT_M])
+        if step == 0:
+            target, release = env.grasp_point(pick) + up, 0
+        elif step == 1:
+            target, release = env.grasp_point(pick) - [0.0, 0.0, PRESS_DEPTH_M], 0
+        elif step == 2:
+            target, release = env.drop_point(place, pick) + up, 0
+        else:
+            target, release = env.drop_point(place, pick), 1
+        target = self._noisy(target)
+        if step == 1:
+            target[2] = max(target[2], 0.0)
+        low, high = env.action_space["pos"].low, env.action_space["pos"].high
+        return {
+            "pos": np.clip(target, low, high).astype(np.float32),
+            "rot": yaw_quat(float(self.rng.normal(0.0, YAW_NOISE_RAD))).astype(np.float32),
+            "release": release,
+        }
+
+
+def run_episode(env: gym.Env, seed: int, oracle: Oracle | None = None, options: dict[str, Any] | None = None):
+    """Roll the oracle out for one episode; returns ``(observations, actions, infos)``.
+
+    The scene and (unless an ``oracle`` is given) the oracle's noise both come
+    from ``seed``, so an episode is a function of its seed alone.
+    ``observations`` has one more entry than ``actions``: the terminal one.
+    """
+    oracle = oracle or Oracle(env, seed=seed)
+    obs, info = env.reset(seed=seed, options=options)
+    observations, actions, infos = [obs], [], [info]
+    done = False
+    while not done:
+        action = oracle.act(obs, info)
+        obs, _, terminated, truncated, info = env.step(action)
+        observations.append(obs)
+        actions.append(action)
+        infos.append(info)
+        done = terminated or truncated or len(actions) >= ACTIONS_PER_EPISODE
+    return observations, actions, infos
+
+
+def success_rate(n_episodes: int, n_distractors: int = 1, seed: int = 0, **env_kwargs) -> float:
+    """Fraction of seeded oracle episodes that ``f_eval`` (the env's success test) accepts."""
+    env = PutInEnv(n_distractors=n_distractors, **env_kwargs)
+    wins = 0
+    for k in range(n_episodes):
+        *_, infos = run_episode(env, seed=seed + k)
+        wins += bool(infos[-1]["success"])
+    env.close()
+    return wins / n_episodes
