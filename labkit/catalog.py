@@ -79,6 +79,20 @@ def is_container(item: Item) -> bool:
     return item[1] in CONTAINER_SHAPES
 
 
+def describe() -> str:
+    """Table 1 of the paper as text, with the template."""
+    rows = [
+        ("object to move", OBJECT_COLORS, OBJECT_SHAPES),
+        ("container", CONTAINER_COLORS, CONTAINER_SHAPES),
+    ]
+    lines = [f"template: {TEMPLATE}"]
+    for role, colors, shapes in rows:
+        lines.append(f"{role:>15}  colors: {', '.join(colors)}")
+        lines.append(f"{'':>15}  shapes: {', '.join(shapes)}")
+    lines.append(f"{len(ITEMS)} items, {NUM_SEMANTIC_IDS} semantic ids (0 background, 1 robot, 2.. items)")
+    return "\n".join(lines)
+
+
 @dataclass(frozen=True)
 class Instruction:
     """A parsed instruction: what to pick and where to place it."""

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 from dataclasses import dataclass
 from typing import Any
 
@@ -99,23 +100,57 @@ CAMERAS = {"top": TOP_CAMERA, "front": FRONT_CAMERA}
 RENDERER = "tiny_renderer"
 
 
+def plain_text(message: str) -> str:
+    """A library message without terminal color codes (Gymnasium colors its warnings)."""
+    return re.sub(r"\x1b\[[0-9;]*m", "", message).removeprefix("WARN: ")
+
+
 class ActionError(ValueError):
     """An action the simulator refuses; the message says what is valid."""
 
 
-def placed_inside(
-    obj_pos: np.ndarray, container_pos: np.ndarray, container_quat: np.ndarray, container: ShapeInfo,
-    z_tolerance_m: float = 0.025,
-) -> bool:
-    """Whether an object whose base is at ``obj_pos`` rests inside (or on) a container.
+#: How far (up or down) from the container's floor an object's base may rest and count as inside.
+INSIDE_Z_TOLERANCE_M = 0.025
 
-    The object's base point, seen in the container's frame, must lie over the
-    container's inner region and within ``z_tolerance_m`` of the floor there.
-    """
+
+def to_container_frame(obj_pos: np.ndarray, container_pos: np.ndarray, container_quat: np.ndarray) -> np.ndarray:
+    """An object's base point seen from the container: x, y along its sides, z up from its base."""
     rot = np.array(p.getMatrixFromQuaternion(container_quat)).reshape(3, 3)
-    local = rot.T @ (np.asarray(obj_pos) - np.asarray(container_pos))
-    hx, hy = container.inner_half_extent_m
-    return bool(abs(local[0]) <= hx and abs(local[1]) <= hy and abs(local[2] - container.floor_m) <= z_tolerance_m)
+    return rot.T @ (np.asarray(obj_pos, dtype=float) - np.asarray(container_pos, dtype=float))
+
+
+def rests_inside(local_pos: np.ndarray, inner_half_extent_m: tuple[float, float], floor_m: float,
+                 z_tolerance_m: float = INSIDE_Z_TOLERANCE_M) -> bool:
+    """The success test in the container's frame: over the inner region, at floor height."""
+    x, y, z = local_pos
+    hx, hy = inner_half_extent_m
+    return bool(abs(x) <= hx and abs(y) <= hy and abs(z - floor_m) <= z_tolerance_m)
+
+
+def placed_inside(obj_pos: np.ndarray, container_pos: np.ndarray, container_quat: np.ndarray,
+                  container: ShapeInfo) -> bool:
+    """Whether an object whose base is at ``obj_pos`` rests inside (or on) a container."""
+    local = to_container_frame(obj_pos, container_pos, container_quat)
+    return rests_inside(local, container.inner_half_extent_m, container.floor_m)
+
+
+def render_item(item: Item, size_px: int = 96) -> np.ndarray:
+    """A close-up RGB portrait of one catalog item alone on the table (for galleries)."""
+    lib = asset_library()
+    client = p.connect(p.DIRECT)
+    try:
+        p.loadURDF(str(lib.table_urdf), useFixedBase=True, physicsClientId=client)
+        p.loadURDF(str(lib.item_urdf(*item)), [0.5, 0.0, 0.0], physicsClientId=client)
+        shape = lib.shapes[item[1]]
+        reach = 2.6 * shape.radius_m + 0.03  # the camera backs off with the item's size
+        view = p.computeViewMatrix((0.5 + reach, 0.0, 0.8 * reach), (0.5, 0.0, shape.height_m / 2), (0, 0, 1),
+                                   physicsClientId=client)
+        proj = p.computeProjectionMatrixFOV(40.0, 1.0, 0.05, 2.0, physicsClientId=client)
+        _, _, rgba, _, _ = p.getCameraImage(size_px, size_px, view, proj, shadow=0, lightDirection=(0.4, -0.3, 1.0),
+                                            renderer=p.ER_TINY_RENDERER, physicsClientId=client)
+    finally:
+        p.disconnect(physicsClientId=client)
+    return np.asarray(rgba, dtype=np.uint8).reshape(size_px, size_px, 4)[:, :, :3].copy()
 
 
 class PutInEnv(gym.Env):

@@ -2,7 +2,8 @@
 
 Each function returns the matplotlib ``Figure`` it draws (and draws nothing
 else), so notebooks stay free of plotting code and a figure can be saved for a
-report with ``fig.savefig(...)``.
+report with ``fig.savefig(...)``. The figure is closed in pyplot before it is
+returned: a notebook shows it once, as the cell's value, whatever the backend.
 """
 
 from __future__ import annotations
@@ -16,6 +17,12 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
 from labkit import catalog
+
+
+def _finish(fig: Figure) -> Figure:
+    """Detach a finished figure from pyplot so that only the returned value displays it."""
+    plt.close(fig)
+    return fig
 
 
 def _mask_colors() -> np.ndarray:
@@ -53,7 +60,7 @@ def show_views(obs: Mapping[str, np.ndarray], title: str | None = None) -> Figur
     _legend(axes[1, 1], [obs["seg_top"], obs["seg_front"]])
     if title:
         fig.suptitle(title)
-    return fig
+    return _finish(fig)
 
 
 def film_strip(frames: Sequence[Mapping[str, np.ndarray]], view: str = "front",
@@ -74,20 +81,25 @@ def film_strip(frames: Sequence[Mapping[str, np.ndarray]], view: str = "front",
                 ax.set_ylabel(v)
     if title:
         fig.suptitle(title)
-    return fig
+    return _finish(fig)
 
 
-def show_catalog(images: Mapping[catalog.Item, np.ndarray]) -> Figure:
-    """A gallery of item images (one per shape), titled with their names."""
-    fig, axes = plt.subplots(2, 5, figsize=(11, 4.4), constrained_layout=True)
-    for ax, (item, image) in zip(axes.ravel(), images.items()):
-        ax.imshow(image)
-        ax.set_title(item[1], fontsize=10)
-        ax.set_xticks([])
-        ax.set_yticks([])
+def show_catalog(size_px: int = 96) -> Figure:
+    """Every shape of Table 1, rendered alone on the table: objects on top, containers below."""
+    from labkit.env import render_item  # the simulator is only needed for this figure
+
+    fig, axes = plt.subplots(2, 5, figsize=(11, 4.6), constrained_layout=True)
+    roles = ((catalog.OBJECT_COLORS, catalog.OBJECT_SHAPES), (catalog.CONTAINER_COLORS, catalog.CONTAINER_SHAPES))
+    for row, (colors, shapes) in enumerate(roles):
+        for col, (color, shape) in enumerate(zip(colors, shapes)):
+            ax = axes[row, col]
+            ax.imshow(render_item((color, shape), size_px))
+            ax.set_title(f"{color} {shape}", fontsize=10)
+            ax.set_xticks([])
+            ax.set_yticks([])
     axes[0, 0].set_ylabel("objects")
     axes[1, 0].set_ylabel("containers")
-    return fig
+    return _finish(fig)
 
 
 def show_id_palette() -> Figure:
@@ -98,4 +110,4 @@ def show_id_palette() -> Figure:
     ax.set_yticks([])
     ax.set_xticks(range(0, catalog.NUM_SEMANTIC_IDS, 2))
     ax.set_title(f"the {catalog.NUM_SEMANTIC_IDS} semantic ids (0 background, 1 robot, then every item)")
-    return fig
+    return _finish(fig)
