@@ -1,7 +1,8 @@
 """``python -m labkit <command>``: the course's long runs, outside a notebook.
 
-Commands: ``bench`` (speed figures), ``notebooks`` (student copies from
-solutions/, optionally executed). Each command's options: ``--help``.
+Commands: ``rollout`` (one oracle episode, headless, end to end), ``bench``
+(speed figures), ``notebooks`` (student copies from solutions/, optionally
+executed). Each command's options: ``--help``.
 """
 
 from __future__ import annotations
@@ -20,14 +21,85 @@ def _image_size(text: str) -> tuple[int, int]:
 
 def _bench(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="python -m labkit bench", description="Print speed figures.")
-    parser.add_argument("what", choices=["env"], help="env: reset, step, render and episode times")
-    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("what", choices=["env", "demos"],
+                        help="env: reset, step, render and episode times; demos: collection speed, 1 and 2 workers")
+    parser.add_argument("--episodes", type=int, default=20, help="episodes (demos: kept per worker setting)")
     parser.add_argument("--image-size", type=_image_size, default=(128, 256), metavar="HxW")
     parser.add_argument("--distractors", type=int, default=1)
     args = parser.parse_args(argv)
+    if args.what == "demos":
+        from labkit.bench import bench_demos
+
+        bench_demos(args.episodes, args.image_size, args.distractors)
+        return 0
     from labkit.bench import bench_env, print_env_bench
 
     print_env_bench(bench_env(args.episodes, args.image_size, args.distractors), args.image_size)
+    return 0
+
+
+def _rollout(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m labkit rollout",
+        description="Run the oracle on one episode, headless: print each action, save a film strip.",
+    )
+    parser.add_argument("--instruction", help="e.g. 'put the cyan star into the pink pan' (default: sampled)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--distractors", type=int, default=1)
+    parser.add_argument("--image-size", type=_image_size, default=(128, 256), metavar="HxW")
+    parser.add_argument("--save", metavar="PNG", help="write both views of every step as a film strip")
+    args = parser.parse_args(argv)
+    from labkit.catalog import InstructionError
+    from labkit.env import PutInEnv
+    from labkit.oracle import run_episode
+
+    try:
+        env = PutInEnv(n_distractors=args.distractors, image_size=args.image_size)
+        options = {"instruction": args.instruction} if args.instruction else None
+        observations, actions, infos = run_episode(env, seed=args.seed, options=options)
+    except (InstructionError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    print(f"instruction: {infos[0]['instruction']}")
+    print(f"scene: {', '.join(' '.join(item) for item in env.items)}")
+    for t, (action, info) in enumerate(zip(actions, infos[1:]), start=1):
+        pos = ", ".join(f"{v:+.3f}" for v in action["pos"])
+        print(f"action {t}: pos ({pos}) m, release {action['release']} -> holding {info['holding']}, "
+              f"{info['physics_steps']} physics steps")
+    if args.save:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        from labkit import viz
+
+        viz.film_strip(observations, view="both", title=infos[0]["instruction"]).savefig(args.save, dpi=100)
+        print(f"film strip: {args.save}")
+    env.close()
+    print(f"success: {infos[-1]['success']}")
+    return 0
+
+
+def _collect(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m labkit collect",
+        description="Algorithm 1: keep N successful oracle episodes in a folder. Run it again on the "
+        "same folder with the same settings to resume an interrupted run.")
+    parser.add_argument("--n", type=int, default=1000, help="successful episodes to keep (default: %(default)s)")
+    parser.add_argument("--out", default="data/demos", help="dataset folder (default: %(default)s)")
+    parser.add_argument("--workers", type=int, default=1, help="processes (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="attempt k uses a seed from (seed, k) (default: %(default)s)")
+    parser.add_argument("--distractors", type=int, default=1, help="distractors per scene (default: %(default)s)")
+    parser.add_argument("--image-size", type=_image_size, default=(128, 256), metavar="HxW",
+                        help="camera image size (default: 128x256)")
+    args = parser.parse_args(argv)
+    from labkit.demos import DemoFormatError, SettingsMismatchError, collect_demos
+
+    try:
+        collect_demos(args.out, args.n, seed=args.seed, workers=args.workers, n_distractors=args.distractors,
+                      image_size=args.image_size)
+    except (SettingsMismatchError, DemoFormatError, FileExistsError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -37,7 +109,7 @@ def _notebooks(argv: list[str]) -> int:
     return coursekit.main(argv)
 
 
-COMMANDS = {"bench": _bench, "notebooks": _notebooks}
+COMMANDS = {"bench": _bench, "rollout": _rollout, "notebooks": _notebooks}
 
 
 def main(argv: list[str] | None = None) -> int:
