@@ -7,7 +7,7 @@ from gymnasium.utils.env_checker import check_env
 
 import labkit
 from labkit import catalog
-from labkit.env import DOWN_QUAT_XYZW, WORKSPACE_M, ActionError, PutInEnv
+from labkit.env import DOWN_QUAT_XYZW, SETTLE_STEPS, WORKSPACE_M, ActionError, PutInEnv
 
 
 @pytest.fixture
@@ -86,6 +86,33 @@ def test_same_seed_same_episode_bit_for_bit_with_suction_active():
     b.close()
 
 
+EPISODE_DIGEST = """
+import hashlib, sys
+sys.path.insert(0, ".")
+from test_env import pick_and_place
+from labkit.env import PutInEnv
+env = PutInEnv()
+obs, _ = env.reset(seed=11)
+digest = hashlib.sha256()
+for o in [obs] + [r[0] for r in pick_and_place(env)]:
+    for key in sorted(o):
+        digest.update(o[key].tobytes())
+print(digest.hexdigest())
+"""
+
+
+def test_same_seed_same_episode_in_another_process():
+    """Nothing depends on the process (hash seeds, ids, the clock): a fresh interpreter agrees."""
+    import os
+    import subprocess
+    import sys
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    runs = [subprocess.run([sys.executable, "-c", EPISODE_DIGEST], capture_output=True, text=True, check=True,
+                           cwd=here) for _ in range(2)]
+    assert runs[0].stdout == runs[1].stdout and len(runs[0].stdout.strip()) == 64
+
+
 def test_different_seeds_differ(env):
     obs_a, info_a = env.reset(seed=1)
     obs_b, info_b = env.reset(seed=2)
@@ -150,7 +177,8 @@ def test_blocked_move_ends_on_the_step_budget(env):
     top = env.grasp_point(("green", "pallet"))
     move(env, top + [0, 0, 0.05], release=1)
     *_, info = move(env, top - [0, 0, 0.02], release=1)  # the cup is off: it pushes on the deck
-    assert info["physics_steps"] == env.move_step_budget + 48 or not info["reached"]
+    assert info["physics_steps"] == env.move_step_budget + SETTLE_STEPS and not info["reached"]
+    assert info["pos_error_m"] > 0.01
 
 
 def test_action_budget_truncates(env):
