@@ -1,0 +1,48 @@
+"""Stage 4: aligned object embeddings from segmentation masks (§3.3.1).
+
+A mask holds one semantic id per pixel. ``nn.Embedding`` maps every id to a
+learned vector of D numbers, turning an H×W mask into a D×H×W image that is
+aligned pixel for pixel with the RGB image. Concatenating the two gives the
+network F = [I; M'] ∈ R^{(3+D)×H×W}: the colors it sees, and *what* each pixel
+belongs to, so that recognising the named object costs it nothing.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from labkit.catalog import NUM_SEMANTIC_IDS
+
+#: Embedding size D of the seed's configuration.
+DEFAULT_EMBEDDING_DIM = 8
+
+
+class ObjectEmbedding(nn.Module):
+    """Masks (B, H, W) of integer ids → embedded masks (B, dim, H, W)."""
+
+    def __init__(self, num_ids: int = NUM_SEMANTIC_IDS, dim: int = DEFAULT_EMBEDDING_DIM) -> None:
+        super().__init__()
+        if num_ids < 1 or dim < 1:
+            raise ValueError(f"num_ids and dim must be positive, got num_ids={num_ids}, dim={dim}")
+        self.num_ids, self.dim = num_ids, dim
+        self.table = nn.Embedding(num_ids, dim)
+
+    def forward(self, masks: torch.Tensor) -> torch.Tensor:
+        if masks.dtype.is_floating_point:
+            raise TypeError(f"masks hold integer ids, got dtype {masks.dtype}")
+        ids = masks.long()
+        if ids.numel() and (int(ids.min()) < 0 or int(ids.max()) >= self.num_ids):
+            raise ValueError(f"mask ids must be in 0..{self.num_ids - 1}, got {int(ids.min())}..{int(ids.max())}")
+        return self.table(ids).movedim(-1, -3)  # (..., H, W, D) -> (..., D, H, W)
+
+
+def aligned_input(rgb: torch.Tensor, masks: torch.Tensor | None, embedding: ObjectEmbedding | None) -> torch.Tensor:
+    """F = [I; M']: uint8 RGB (..., H, W, 3) scaled to [0, 1], with embedded masks as extra channels.
+
+    Without an embedding (the baseline) the result is the RGB image alone, (..., 3, H, W).
+    """
+    image = rgb.movedim(-1, -3).float() / 255.0
+    if embedding is None:
+        return image
+    return torch.cat([image, embedding(masks)], dim=-3)

@@ -1,0 +1,266 @@
+"""The policy network π_θ(a | o, y) and its loss (§3.3, Figure 2, equations 1–3).
+
+Both camera views go through one ResNet-18 trained from scratch, its first
+convolution widened to the stacked input channels n·(3+D). The two image
+features, the frozen language vector of the instruction and the end-effector
+state are concatenated and an MLP predicts the action: pos (3), rot (4) and
+release (1).
+
+Positions are predicted in workspace units (each axis mapped to [-1, 1]) so
+that the three L2 terms of the loss have comparable sizes; ``act`` turns them
+back into metres.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torchvision.models import resnet18
+
+from labkit.catalog import NUM_SEMANTIC_IDS
+from labkit.embedding import DEFAULT_EMBEDDING_DIM, ObjectEmbedding, aligned_input
+from labkit.env import WORKSPACE_M
+from labkit.stacking import DEFAULT_FRAMES, early_fusion
+
+CHECKPOINT_FORMAT = 1
+VIEWS = ("top", "front")
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Everything that fixes a policy's architecture; stored in every checkpoint."""
+
+    name: str
+    embedding_dim: int  # 0: RGB only (the no-embedding baseline)
+    frames: int  # 1: no frame stacking
+    image_size: tuple[int, int] = (128, 256)  # what the network sees (H, W); observations are resized
+    language_model: str | None = None  # None: the packaged all-MiniLM-L6-v2
+    language_dim: int = 384
+    hidden: int = 256
+    loss_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)  # pos, rot, release
+
+    @property
+    def in_channels(self) -> int:
+        """Channels of the ResNet's input: n frames of RGB plus D embedding channels."""
+        return self.frames * (3 + self.embedding_dim)
+
+
+#: The configurations of Table 2.
+CONFIGS: dict[str, PolicyConfig] = {
+    "ours": PolicyConfig("ours", embedding_dim=DEFAULT_EMBEDDING_DIM, frames=DEFAULT_FRAMES),
+    "no_embedding": PolicyConfig("no_embedding", embedding_dim=0, frames=DEFAULT_FRAMES),
+    "no_stacking": PolicyConfig("no_stacking", embedding_dim=DEFAULT_EMBEDDING_DIM, frames=1),
+}
+
+
+def get_config(name: str, **overrides: Any) -> PolicyConfig:
+    """A Table 2 configuration by name, with fields replaced (e.g. ``image_size=(64, 128)``)."""
+    if name not in CONFIGS:
+        raise ValueError(f"unknown policy config {name!r}; valid: {', '.join(CONFIGS)}")
+    fields = {f.name for f in dataclasses.fields(PolicyConfig)}
+    unknown = set(overrides) - fields
+    if unknown:
+        raise ValueError(f"unknown config field(s) {sorted(unknown)}; valid: {', '.join(sorted(fields))}")
+    if "image_size" in overrides:
+        overrides["image_size"] = tuple(overrides["image_size"])
+    return dataclasses.replace(CONFIGS[name], **overrides)
+
+
+_LOW = torch.tensor(WORKSPACE_M[:, 0], dtype=torch.float32)
+_SPAN = torch.tensor(WORKSPACE_M[:, 1] - WORKSPACE_M[:, 0], dtype=torch.float32)
+
+
+def normalize_pos(pos_m: torch.Tensor) -> torch.Tensor:
+    """Metres → workspace units in [-1, 1] per axis."""
+    return 2.0 * (pos_m - _LOW.to(pos_m)) / _SPAN.to(pos_m) - 1.0
+
+
+def denormalize_pos(units: torch.Tensor) -> torch.Tensor:
+    """Workspace units → metres."""
+    return (units + 1.0) / 2.0 * _SPAN.to(units) + _LOW.to(units)
+
+
+def bc_loss(pred: dict[str, torch.Tensor], target: dict[str, torch.Tensor],
+            weights: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Equations (1)–(3): mean squared error of pos (over x, y, z), rot (over a, b, c, d) and release.
+
+    ``pred["pos"]`` and ``target["pos"]`` are in workspace units. Returns the
+    weighted sum and the three terms (averaged over the batch).
+    """
+    terms = {
+        "pos": ((target["pos"] - pred["pos"]) ** 2).mean(dim=-1).mean(),
+        "rot": ((target["rot"] - pred["rot"]) ** 2).mean(dim=-1).mean(),
+        "release": ((target["release"].reshape(-1) - pred["release"].reshape(-1)) ** 2).mean(),
+    }
+    w_pos, w_rot, w_release = weights
+    return w_pos * terms["pos"] + w_rot * terms["rot"] + w_release * terms["release"], terms
+
+
+def _resize(images: torch.Tensor, size: tuple[int, int], masks: bool) -> torch.Tensor:
+    """Resize (N, C, H, W) by an integer factor: area average for RGB, centre sample for masks."""
+    h, w = images.shape[-2:]
+    if (h, w) == tuple(size):
+        return images
+    if h % size[0] or w % size[1] or h // size[0] != w // size[1]:
+        raise ValueError(f"observations of {h}x{w} cannot be shrunk evenly to the policy's {size[0]}x{size[1]}")
+    k = h // size[0]
+    return images[..., k // 2::k, k // 2::k] if masks else F.avg_pool2d(images, k)
+
+
+class Policy(nn.Module):
+    """π_θ: stacked views + instruction vector + ee_state → (pos, rot, release)."""
+
+    def __init__(self, config: PolicyConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.embedding = ObjectEmbedding(NUM_SEMANTIC_IDS, config.embedding_dim) if config.embedding_dim else None
+        trunk = resnet18(weights=None)  # trained from scratch
+        trunk.conv1 = nn.Conv2d(config.in_channels, 64, kernel_size=7, stride=2, padding=3, bias=False)
+        trunk.fc = nn.Identity()
+        self.trunk = trunk
+        features = 512 * len(VIEWS) + config.language_dim + 2
+        self.head = nn.Sequential(
+            nn.Linear(features, config.hidden), nn.ReLU(),
+            nn.Linear(config.hidden, config.hidden), nn.ReLU(),
+            nn.Linear(config.hidden, 8),
+        )
+        self._language = None  # the frozen encoder is shared, never part of the checkpoint
+
+    @classmethod
+    def from_config(cls, name: str | PolicyConfig, **overrides: Any) -> "Policy":
+        """``Policy.from_config("ours")``: a fresh, untrained policy of a Table 2 configuration."""
+        config = name if isinstance(name, PolicyConfig) else get_config(name, **overrides)
+        return cls(config)
+
+    # ------------------------------------------------------------------ network
+
+    def view_input(self, rgb: torch.Tensor, seg: torch.Tensor | None) -> torch.Tensor:
+        """(B, n, H, W, 3) uint8 RGB and (B, n, H, W) masks → (B, n·(3+D), h, w) network input."""
+        b, n, height, width = rgb.shape[:4]
+        if n != self.config.frames:
+            raise ValueError(f"this policy stacks {self.config.frames} frame(s), got {n}")
+        size = self.config.image_size
+        pixels = _resize(rgb.reshape(b * n, height, width, 3).movedim(-1, 1).float(), size, masks=False)
+        masks = None
+        if self.embedding is not None:
+            masks = _resize(seg.reshape(b * n, 1, height, width), size, masks=True)[:, 0]
+        image = aligned_input(pixels.movedim(1, -1), masks, self.embedding)  # F = [I; M'], (b·n, C, h, w)
+        return early_fusion(image.reshape(b, n, *image.shape[1:]))
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Predict pos (workspace units), rot (raw quaternion) and release from a batch."""
+        views = [self.view_input(batch[f"rgb_{v}"], batch.get(f"seg_{v}")) for v in VIEWS]
+        b = views[0].shape[0]
+        features = self.trunk(torch.cat(views, dim=0))  # one shared trunk, both views in one pass
+        features = torch.cat([features[:b], features[b:]], dim=1)
+        fused = torch.cat([features, batch["language"].to(features), batch["ee_state"].to(features)], dim=1)
+        out = self.head(fused)
+        return {"pos": out[:, :3], "rot": out[:, 3:7], "release": out[:, 7]}
+
+    # ------------------------------------------------------------------ acting
+
+    @property
+    def language(self):
+        """The frozen language encoder of this config (loaded on first use)."""
+        if self._language is None:
+            from labkit.language import LanguageEncoder
+
+            self._language = LanguageEncoder(self.config.language_model)
+            if self._language.dim != self.config.language_dim:
+                raise ValueError(f"language model gives {self._language.dim}-d vectors, config expects "
+                                 f"{self.config.language_dim}")
+        return self._language
+
+    @torch.no_grad()
+    def act(self, history: list[dict[str, np.ndarray]], instruction: str) -> dict[str, Any]:
+        """The action for the latest observation of ``history`` (earlier ones feed the frame stack)."""
+        from labkit.stacking import stack_observations
+
+        self.eval()
+        stacked = stack_observations(history, self.config.frames)
+        batch = {k: torch.from_numpy(v).unsqueeze(0) for k, v in stacked.items() if k != "ee_state"}
+        batch["ee_state"] = torch.from_numpy(history[-1]["ee_state"]).unsqueeze(0)
+        batch["language"] = self.language.encode([instruction])
+        out = self(batch)
+        pos = denormalize_pos(out["pos"][0]).numpy()
+        rot = out["rot"][0].numpy()
+        if not np.all(np.isfinite(rot)) or np.linalg.norm(rot) < 1e-6:
+            rot = np.array([1.0, 0.0, 0.0, 0.0])
+        return {
+            "pos": np.clip(pos, WORKSPACE_M[:, 0], WORKSPACE_M[:, 1]).astype(np.float32),
+            "rot": (rot / np.linalg.norm(rot)).astype(np.float32),
+            "release": int(out["release"][0].item() > 0.5),
+        }
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def save(self, path: str | Path, half: bool = False, extra: dict[str, Any] | None = None) -> Path:
+        """Write a checkpoint (weights, config, labkit version) atomically; ``half`` stores fp16 weights."""
+        import os
+        import tempfile
+
+        import labkit
+
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        state = {k: (v.half() if half and v.is_floating_point() else v) for k, v in self.state_dict().items()}
+        payload = {"format": CHECKPOINT_FORMAT, "labkit_version": labkit.__version__,
+                   "config": dataclasses.asdict(self.config), "state_dict": state, "extra": extra or {}}
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+        os.close(fd)
+        try:
+            torch.save(payload, tmp)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        return path
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be loaded as asked; the message says why."""
+
+
+def load_policy(path: str | Path, config: str | PolicyConfig | None = None) -> Policy:
+    """A checkpoint back to a :class:`Policy`, with its config and image size.
+
+    With ``config`` given, the checkpoint must have been trained with it.
+    """
+    import labkit
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # a truncated or foreign file
+        raise CheckpointError(f"{path} is not a readable labkit checkpoint ({error.__class__.__name__})") from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path} is not a labkit checkpoint of format {CHECKPOINT_FORMAT}")
+    stored = dict(payload["config"])
+    stored["image_size"] = tuple(stored["image_size"])
+    stored["loss_weights"] = tuple(stored["loss_weights"])
+    try:
+        saved = PolicyConfig(**stored)
+    except TypeError as error:
+        raise CheckpointError(f"{path} was written by labkit {payload.get('labkit_version')} with a config this "
+                              f"version ({labkit.__version__}) does not know: {error}") from None
+    if config is not None:
+        wanted = config if isinstance(config, PolicyConfig) else get_config(config)
+        if (isinstance(config, str) and saved.name != config) or (isinstance(config, PolicyConfig) and saved != wanted):
+            raise CheckpointError(f"{path} holds a {saved.name!r} policy ({saved}), not the requested {wanted}")
+    policy = Policy(saved)
+    state = {k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
+    try:
+        policy.load_state_dict(state)
+    except RuntimeError as error:
+        raise CheckpointError(f"{path} does not match this labkit's {saved.name!r} network: {error}") from None
+    policy.eval()
+    return policy

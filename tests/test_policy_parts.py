@@ -1,0 +1,190 @@
+"""Stages 4–6 piece by piece: embeddings, stacking, the frozen language model, the policy and its loss."""
+
+import numpy as np
+import pytest
+import torch
+
+from labkit import catalog
+from labkit.embedding import ObjectEmbedding, aligned_input
+from labkit.policy import (CONFIGS, CheckpointError, Policy, bc_loss, denormalize_pos, get_config, load_policy,
+                           normalize_pos)
+from labkit.stacking import early_fusion, frame_indices, stack_frames, stack_observations
+
+
+# ------------------------------------------------------------------ §3.3.1 embedding
+
+def test_embedding_shapes_and_alignment():
+    emb = ObjectEmbedding(catalog.NUM_SEMANTIC_IDS, 8)
+    masks = torch.zeros(2, 4, 6, dtype=torch.uint8)
+    masks[0, 1, 2] = 20
+    out = emb(masks)
+    assert out.shape == (2, 8, 4, 6)
+    assert torch.equal(out[0, :, 1, 2], emb.table.weight[20])  # the pixel's vector is its id's row
+    assert torch.equal(out[1, :, 0, 0], emb.table.weight[0])
+    rgb = torch.full((2, 4, 6, 3), 255, dtype=torch.uint8)
+    f = aligned_input(rgb, masks, emb)
+    assert f.shape == (2, 3 + 8, 4, 6) and torch.all(f[:, :3] == 1.0)
+    assert aligned_input(rgb, masks, None).shape == (2, 3, 4, 6)
+
+
+def test_embedding_bad_ids():
+    emb = ObjectEmbedding(10, 4)
+    with pytest.raises(ValueError, match="0..9"):
+        emb(torch.tensor([[10]]))
+    with pytest.raises(TypeError, match="integer ids"):
+        emb(torch.zeros(1, 1))
+    with pytest.raises(ValueError, match="positive"):
+        ObjectEmbedding(0, 4)
+
+
+# ------------------------------------------------------------------ §3.3.2 stacking
+
+def test_stack_frames_repeats_the_first():
+    assert stack_frames(["a"], 4) == ["a", "a", "a", "a"]
+    assert stack_frames(["a", "b", "c"], 4) == ["a", "a", "b", "c"]
+    assert stack_frames(list("abcdef"), 4) == list("cdef")
+    assert stack_frames(list("abc"), 1) == ["c"]
+    assert frame_indices(0, 3) == [0, 0, 0] and frame_indices(5, 2) == [4, 5]
+
+
+def test_stacking_bad_input():
+    with pytest.raises(ValueError, match="empty"):
+        stack_frames([], 4)
+    with pytest.raises(ValueError, match="at least 1"):
+        frame_indices(2, 0)
+    with pytest.raises(ValueError, match="batch, frames"):
+        early_fusion(torch.zeros(2, 3, 4, 5))
+
+
+def test_stack_observations_and_early_fusion():
+    history = [{"rgb_top": np.full((2, 3, 3), t, np.uint8)} for t in range(3)]
+    stacked = stack_observations(history, 4)
+    assert stacked["rgb_top"].shape == (4, 2, 3, 3)
+    assert stacked["rgb_top"][:, 0, 0, 0].tolist() == [0, 0, 1, 2]
+    x = torch.arange(2 * 3 * 2 * 1 * 1).reshape(2, 3, 2, 1, 1)
+    assert early_fusion(x).shape == (2, 6, 1, 1)
+    assert early_fusion(x)[1, :, 0, 0].tolist() == x[1].reshape(-1).tolist()
+
+
+# ------------------------------------------------------------------ §3.3.3 language
+
+@pytest.fixture(scope="module")
+def encoder():
+    from labkit.language import LanguageEncoder
+
+    return LanguageEncoder()
+
+
+def test_language_vectors_are_frozen_cached_and_distinct(encoder):
+    assert encoder.dim == 384
+    assert all(not p.requires_grad for p in encoder.model.parameters())
+    before = [p.clone() for p in encoder.model.parameters()]
+    a = encoder.encode(["put the cyan star into the pink pan", "put the red block into the green bowl"])
+    again = encoder.encode("put the cyan star into the pink pan")
+    assert a.shape == (2, 384) and a.dtype == torch.float32 and not a.requires_grad
+    assert torch.equal(a[0], again[0]) and encoder.cache_size == 2
+    assert torch.cosine_similarity(a[0], a[1], dim=0) < 0.99
+    assert all(torch.equal(p, q) for p, q in zip(before, encoder.model.parameters()))
+
+
+def test_language_model_errors(tmp_path):
+    from labkit.language import LanguageEncoder
+
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        LanguageEncoder(str(tmp_path / "no" / "such-model"))
+    with pytest.raises(OSError, match="offline"):
+        LanguageEncoder(str(tmp_path))  # a folder that holds no model
+    with pytest.raises(OSError, match="offline"):
+        LanguageEncoder("distilbert-base-uncased-not-in-cache")
+
+
+# ------------------------------------------------------------------ the policy
+
+def _batch(config, b=2, size=(32, 64)):
+    g = torch.Generator().manual_seed(0)
+    n = config.frames
+    batch = {f"rgb_{v}": torch.randint(0, 256, (b, n, *size, 3), dtype=torch.uint8, generator=g) for v in ("top", "front")}
+    batch.update({f"seg_{v}": torch.randint(0, 52, (b, n, *size), dtype=torch.uint8, generator=g) for v in ("top", "front")})
+    batch["ee_state"] = torch.tensor([[1.0, 0.0]] * b)
+    batch["language"] = torch.randn(b, config.language_dim, generator=g)
+    return batch
+
+
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_policy_shapes_per_config(name):
+    policy = Policy.from_config(name, image_size=(16, 32))
+    assert policy.trunk.conv1.in_channels == policy.config.in_channels
+    assert (policy.embedding is None) == (name == "no_embedding")
+    out = policy(_batch(policy.config))
+    assert out["pos"].shape == (2, 3) and out["rot"].shape == (2, 4) and out["release"].shape == (2,)
+
+
+def test_ours_has_embedding_and_four_frames():
+    ours = get_config("ours")
+    assert ours.embedding_dim > 0 and ours.frames == 4 and ours.in_channels == 4 * (3 + ours.embedding_dim)
+    assert get_config("no_stacking").frames == 1 and get_config("no_embedding").embedding_dim == 0
+
+
+def test_bad_config_names():
+    with pytest.raises(ValueError, match="valid: ours, no_embedding, no_stacking"):
+        get_config("mine")
+    with pytest.raises(ValueError, match="unknown config field"):
+        get_config("ours", layers=50)
+
+
+def test_loss_matches_a_hand_computation():
+    pred = {"pos": torch.tensor([[0.0, 0.0, 0.0]]), "rot": torch.tensor([[1.0, 0.0, 0.0, 0.0]]),
+            "release": torch.tensor([0.2])}
+    target = {"pos": torch.tensor([[0.3, 0.0, -0.3]]), "rot": torch.tensor([[0.0, 1.0, 0.0, 0.0]]),
+              "release": torch.tensor([1.0])}
+    total, terms = bc_loss(pred, target, weights=(2.0, 1.0, 0.5))
+    assert terms["pos"].item() == pytest.approx((0.09 + 0.09) / 3)   # eq. (1): mean over x, y, z
+    assert terms["rot"].item() == pytest.approx((1 + 1) / 4)          # eq. (2): mean over a, b, c, d
+    assert terms["release"].item() == pytest.approx(0.64)             # eq. (3)
+    assert total.item() == pytest.approx(2 * 0.06 + 0.5 + 0.5 * 0.64)
+
+
+def test_pos_normalization_round_trips():
+    from labkit.env import WORKSPACE_M
+
+    corners = torch.tensor(WORKSPACE_M.T, dtype=torch.float32)
+    assert torch.allclose(normalize_pos(corners), torch.tensor([[-1.0] * 3, [1.0] * 3]))
+    x = torch.tensor([[0.5, 0.1, 0.2]])
+    assert torch.allclose(denormalize_pos(normalize_pos(x)), x)
+
+
+def test_checkpoint_round_trip_and_mismatch(tmp_path):
+    policy = Policy.from_config("no_stacking", image_size=(16, 32))
+    batch = _batch(policy.config)
+    policy.eval()
+    path = policy.save(tmp_path / "p.pt")
+    loaded = load_policy(path)
+    assert loaded.config == policy.config
+    with torch.no_grad():
+        assert torch.equal(loaded(batch)["pos"], policy(batch)["pos"])
+    half = load_policy(policy.save(tmp_path / "half.pt", half=True))
+    with torch.no_grad():
+        assert torch.allclose(half(batch)["pos"], policy(batch)["pos"], atol=5e-2)
+    assert load_policy(path, config="no_stacking").config.name == "no_stacking"
+    with pytest.raises(CheckpointError, match="not the requested"):
+        load_policy(path, config="ours")
+    with pytest.raises(FileNotFoundError):
+        load_policy(tmp_path / "missing.pt")
+    broken = tmp_path / "broken.pt"
+    broken.write_bytes(path.read_bytes()[:1000])
+    with pytest.raises(CheckpointError, match="not a readable labkit checkpoint"):
+        load_policy(broken)
+    assert not list(tmp_path.glob(".*")), "atomic save leaves no temp file"
+
+
+def test_policy_acts_in_the_env(encoder):
+    from labkit.env import PutInEnv
+
+    env = PutInEnv(image_size=(32, 64))
+    obs, info = env.reset(seed=0)
+    policy = Policy.from_config("ours", image_size=(32, 64))
+    policy._language = encoder
+    action = policy.act([obs], info["instruction"])
+    assert env.action_space.contains({**action, "release": np.int64(action["release"])})
+    env.step(action)
+    env.close()
