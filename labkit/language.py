@@ -12,6 +12,7 @@ each distinct instruction is encoded once and cached.
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -88,3 +89,9 @@ class LanguageEncoder:
     def cache_size(self) -> int:
         """How many distinct instructions have been encoded so far."""
         return len(self._cache)
+
+
+@functools.lru_cache(maxsize=4)
+def shared_encoder(model: str | None = None) -> LanguageEncoder:
+    """One encoder per model per process: it is frozen, so every policy can share it (and its cache)."""
+    return LanguageEncoder(model)

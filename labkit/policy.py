@@ -41,6 +41,7 @@ class PolicyConfig:
     embedding_dim: int  # 0: RGB only (the no-embedding baseline)
     frames: int  # 1: no frame stacking
     image_size: tuple[int, int] = (128, 256)  # what the network sees (H, W); observations are resized
+    observation_size: tuple[int, int] = (128, 256)  # what the env renders (the training data's size)
     language_model: str | None = None  # None: the packaged all-MiniLM-L6-v2
     language_dim: int = 384
     hidden: int = 256
@@ -68,8 +69,9 @@ def get_config(name: str, **overrides: Any) -> PolicyConfig:
     unknown = set(overrides) - fields
     if unknown:
         raise ValueError(f"unknown config field(s) {sorted(unknown)}; valid: {', '.join(sorted(fields))}")
-    if "image_size" in overrides:
-        overrides["image_size"] = tuple(overrides["image_size"])
+    for key in ("image_size", "observation_size"):
+        if key in overrides:
+            overrides[key] = tuple(overrides[key])
     return dataclasses.replace(CONFIGS[name], **overrides)
 
 
@@ -158,7 +160,8 @@ class Policy(nn.Module):
         """Predict pos (workspace units), rot (raw quaternion) and release from a batch."""
         views = [self.view_input(batch[f"rgb_{v}"], batch.get(f"seg_{v}")) for v in VIEWS]
         b = views[0].shape[0]
-        features = self.trunk(torch.cat(views, dim=0))  # one shared trunk, both views in one pass
+        images = torch.cat(views, dim=0).contiguous(memory_format=torch.channels_last)
+        features = self.trunk(images)  # one shared trunk, both views in one pass
         features = torch.cat([features[:b], features[b:]], dim=1)
         fused = torch.cat([features, batch["language"].to(features), batch["ee_state"].to(features)], dim=1)
         out = self.head(fused)
@@ -170,9 +173,9 @@ class Policy(nn.Module):
     def language(self):
         """The frozen language encoder of this config (loaded on first use)."""
         if self._language is None:
-            from labkit.language import LanguageEncoder
+            from labkit.language import shared_encoder
 
-            self._language = LanguageEncoder(self.config.language_model)
+            self._language = shared_encoder(self.config.language_model)
             if self._language.dim != self.config.language_dim:
                 raise ValueError(f"language model gives {self._language.dim}-d vectors, config expects "
                                  f"{self.config.language_dim}")
@@ -246,6 +249,7 @@ def load_policy(path: str | Path, config: str | PolicyConfig | None = None) -> P
         raise CheckpointError(f"{path} is not a labkit checkpoint of format {CHECKPOINT_FORMAT}")
     stored = dict(payload["config"])
     stored["image_size"] = tuple(stored["image_size"])
+    stored["observation_size"] = tuple(stored.get("observation_size", (128, 256)))
     stored["loss_weights"] = tuple(stored["loss_weights"])
     try:
         saved = PolicyConfig(**stored)

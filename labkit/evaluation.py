@@ -1,0 +1,141 @@
+"""Online evaluation: let a policy act in the simulator and count successes (§5.3).
+
+Validation loss is a poor guide for multimodal actions, so a policy is judged
+the way the paper judges it: by rolling it out for whole episodes and recording
+the success rate. Seeds are explicit: a training run validates on
+``VALIDATION_SEED + k`` and a final test uses the seeds a user gives
+(``python -m labkit evaluate --seed S`` uses S, S+1, …), never the seeds the
+demonstrations were collected with.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from labkit.env import PutInEnv
+
+#: Base seed of the validation episodes a training run selects checkpoints on.
+VALIDATION_SEED = 1_000_000
+
+
+@dataclass
+class Rollout:
+    """One episode as a policy (or the oracle) lived it: what it saw, what it did, how it ended."""
+
+    instruction: str
+    seed: int
+    observations: list[dict[str, np.ndarray]]
+    actions: list[dict[str, Any]]
+    success: bool
+    failure: str | None = None
+    infos: list[dict[str, Any]] = field(default_factory=list)
+
+    def save(self, path: str | Path) -> Path:
+        """Write the rollout as one compressed ``.npz`` (atomic)."""
+        path = Path(path)
+        arrays: dict[str, np.ndarray] = {}
+        for key in self.observations[0]:
+            arrays[f"obs_{key}"] = np.stack([o[key] for o in self.observations])
+        if self.actions:
+            arrays["action_pos"] = np.stack([np.asarray(a["pos"], np.float32) for a in self.actions])
+            arrays["action_rot"] = np.stack([np.asarray(a["rot"], np.float32) for a in self.actions])
+            arrays["action_release"] = np.array([int(a["release"]) for a in self.actions], np.int64)
+        header = {"instruction": self.instruction, "seed": self.seed, "success": self.success,
+                  "failure": self.failure, "infos": self.infos}
+        arrays["header"] = np.array(json.dumps(header))
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
+        os.close(fd)
+        try:
+            np.savez_compressed(tmp, **arrays)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Rollout":
+        """Read a rollout written by :meth:`save`."""
+        try:
+            with np.load(path) as data:
+                header = json.loads(str(data["header"]))
+                keys = [k for k in data.files if k.startswith("obs_")]
+                steps = len(data[keys[0]])
+                observations = [{k[4:]: data[k][t] for k in keys} for t in range(steps)]
+                actions = []
+                if "action_pos" in data.files:
+                    actions = [{"pos": p, "rot": r, "release": int(rel)} for p, r, rel in
+                               zip(data["action_pos"], data["action_rot"], data["action_release"])]
+        except (OSError, ValueError, KeyError, IndexError) as error:
+            raise ValueError(f"{path} is not a readable labkit rollout ({error.__class__.__name__})") from None
+        return cls(header["instruction"], header["seed"], observations, actions, header["success"],
+                   header["failure"], header["infos"])
+
+
+def rollout(env: PutInEnv, act: Callable[[list[dict[str, np.ndarray]], str], dict[str, Any]], seed: int,
+            options: dict[str, Any] | None = None) -> Rollout:
+    """One episode of ``act(history, instruction) -> action`` until it ends (success, failure, budget)."""
+    obs, info = env.reset(seed=seed, options=options)
+    observations, actions, infos = [obs], [], [info]
+    done = False
+    while not done:
+        action = act(observations, info["instruction"])
+        obs, _, terminated, truncated, info = env.step(action)
+        observations.append(obs)
+        actions.append(action)
+        infos.append(info)
+        done = terminated or truncated
+    return Rollout(infos[0]["instruction"], seed, observations, actions, bool(info["success"]), info["failure"], infos)
+
+
+def evaluate(policy, episodes: int = 40, seed: int = 0, n_distractors: int = 1,
+             exclude_seeds: set[int] | None = None, keep_rollouts: bool = True,
+             env: PutInEnv | None = None) -> dict[str, Any]:
+    """Roll ``policy`` out on seeds ``seed, seed+1, …`` (skipping ``exclude_seeds``).
+
+    Returns ``success_rate``, ``successes``, ``episodes``, ``seeds`` and (unless
+    ``keep_rollouts`` is false) the :class:`Rollout` of every episode.
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes must be at least 1, got {episodes}")
+    own_env = env is None
+    env = env or PutInEnv(n_distractors=n_distractors, image_size=policy_observation_size(policy))
+    exclude = exclude_seeds or set()
+    seeds, s = [], seed
+    while len(seeds) < episodes:
+        if s not in exclude:
+            seeds.append(s)
+        s += 1
+    results = [rollout(env, policy.act, s) for s in seeds]
+    if own_env:
+        env.close()
+    successes = sum(r.success for r in results)
+    out: dict[str, Any] = {"success_rate": successes / episodes, "successes": successes, "episodes": episodes,
+                           "seed": seed, "seeds": seeds, "n_distractors": n_distractors}
+    if keep_rollouts:
+        out["rollouts"] = results
+    return out
+
+
+def policy_observation_size(policy) -> tuple[int, int]:
+    """The image size a policy's observations are rendered at (its training data's)."""
+    return tuple(policy.config.observation_size)
+
+
+def summary_line(result: dict[str, Any]) -> str:
+    """``success_rate: 0.87 (87/100)`` — the last line ``python -m labkit evaluate`` prints."""
+    return f"success_rate: {result['success_rate']:.2f} ({result['successes']}/{result['episodes']})"
+
+
+def as_json(result: dict[str, Any]) -> dict[str, Any]:
+    """The JSON the CLI writes: counts and seeds, no rollouts."""
+    return {k: v for k, v in result.items() if k != "rollouts"}
+
+

@@ -1,0 +1,102 @@
+"""Behavioural cloning, resume, online evaluation and the train/evaluate commands, at toy scale."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from labkit.evaluation import Rollout, evaluate, summary_line
+from labkit.policy import CheckpointError, load_policy
+from labkit.training import Recipe, train
+
+TINY = Recipe("tiny", epochs=3, image_size=(16, 32), eval_every=0, batch_size=4)
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    from labkit.demos import collect_demos
+
+    folder = tmp_path_factory.mktemp("demos")
+    collect_demos(folder, 3, seed=0, workers=1, image_size=(32, 64))
+    return folder
+
+
+def test_training_fits_the_demonstrations(demos):
+    result = train("ours", demos, epochs=8, recipe=TINY, seed=0)
+    losses = [h["loss"] for h in result.history]
+    assert len(losses) == 8 and losses[-1] < 0.5 * losses[0]
+    assert result.policy.config.observation_size == (32, 64)
+
+
+def test_interrupted_run_resumes_to_the_same_weights(demos, tmp_path, monkeypatch):
+    whole = train("no_stacking", demos, recipe=TINY, out=tmp_path / "whole")
+
+    import labkit.training as training
+
+    real_progress = training.progress
+
+    class Crash(Exception):
+        pass
+
+    def crashing_progress(*args, **kwargs):
+        bar = real_progress(*args, **kwargs)
+        update = bar.update
+
+        def update_then_crash(n=1):
+            update(n)
+            raise Crash  # the run dies right after epoch 1 was saved
+
+        bar.update = update_then_crash
+        return bar
+
+    monkeypatch.setattr(training, "progress", crashing_progress)
+    with pytest.raises(Crash):
+        train("no_stacking", demos, recipe=TINY, out=tmp_path / "cut")
+    monkeypatch.setattr(training, "progress", real_progress)
+    resumed = train("no_stacking", demos, recipe=TINY, out=tmp_path / "cut")
+    assert [h["epoch"] for h in resumed.history] == [1, 2, 3]
+    for (name, a), b in zip(whole.policy.state_dict().items(), resumed.policy.state_dict().values()):
+        assert torch.equal(a, b), name
+    with pytest.raises(CheckpointError, match="other settings"):
+        train("ours", demos, recipe=TINY, out=tmp_path / "cut")
+
+
+def test_evaluate_and_rollout_round_trip(demos, tmp_path):
+    result = train("ours", demos, epochs=1, recipe=TINY)
+    out = evaluate(result.policy, episodes=2, seed=5)
+    assert out["episodes"] == 2 and 0 <= out["success_rate"] <= 1 and out["seeds"] == [5, 6]
+    assert summary_line(out).startswith("success_rate: ")
+    rollout = out["rollouts"][0]
+    assert len(rollout.observations) == len(rollout.actions) + 1
+    back = Rollout.load(rollout.save(tmp_path / "r.npz"))
+    assert back.instruction == rollout.instruction and back.success == rollout.success
+    assert np.array_equal(back.observations[-1]["rgb_top"], rollout.observations[-1]["rgb_top"])
+    skipped = evaluate(result.policy, episodes=2, seed=5, exclude_seeds={5}, keep_rollouts=False)
+    assert skipped["seeds"] == [6, 7] and "rollouts" not in skipped
+    (tmp_path / "junk.npz").write_bytes(b"junk")
+    with pytest.raises(ValueError, match="not a readable labkit rollout"):
+        Rollout.load(tmp_path / "junk.npz")
+
+
+def test_train_and_evaluate_commands(demos, tmp_path, capsys, monkeypatch):
+    import labkit.training as training
+    from labkit.__main__ import main
+
+    monkeypatch.setitem(training.RECIPES, "cpu", TINY)
+    run = tmp_path / "run"
+    assert main(["train", "--data", str(demos), "--config", "ours", "--out", str(run), "--epochs", "1",
+                 "--eval-every", "1", "--eval-episodes", "1"]) == 0
+    assert "epoch 1: validation success" in capsys.readouterr().out
+    assert load_policy(run / "best.pt", config="ours").config.name == "ours"
+    history = json.loads((run / "history.json").read_text())
+    assert history["history"][0]["epoch"] == 1 and "success_rate" in history["history"][0]
+    report = tmp_path / "eval.json"
+    assert main(["evaluate", "--checkpoint", str(run / "last.pt"), "--episodes", "2", "--seed", "9",
+                 "--json", str(report)]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    data = json.loads(report.read_text())
+    assert last == f"success_rate: {data['success_rate']:.2f} ({data['successes']}/2)"
+    assert data["episodes"] == 2 and data["seed"] == 9
+    assert main(["evaluate", "--checkpoint", str(tmp_path / "missing.pt")]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
