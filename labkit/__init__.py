@@ -5,8 +5,10 @@ Each stage of the lab lives in one module; its public names are re-exported here
 
 from labkit.catalog import Instruction, InstructionError, parse_instruction
 from labkit.env import ActionError, PutInEnv
+from labkit.oracle import Oracle
 
-__all__ = ["ActionError", "Instruction", "InstructionError", "PutInEnv", "parse_instruction"]
+__all__ = ["ActionError", "Instruction", "InstructionError", "PutInEnv", "parse_instruction",
+           "Oracle", "collect_demos", "DemoDataset"]
 __version__ = "0.1.0"
 
 
@@ -18,3 +20,15 @@ def _register() -> None:
 
 
 _register()
+
+#: Names imported on first use: labkit.demos needs torch, which `import labkit` (and every
+#: collection worker process) should not pay for (about 450 MiB and a second per process).
+_LAZY = {"collect_demos": "labkit.demos", "DemoDataset": "labkit.demos"}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'labkit' has no attribute {name!r}")

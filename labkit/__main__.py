@@ -109,7 +109,7 @@ def _notebooks(argv: list[str]) -> int:
     return coursekit.main(argv)
 
 
-COMMANDS = {"bench": _bench, "rollout": _rollout, "notebooks": _notebooks}
+COMMANDS = {"bench": _bench, "rollout": _rollout, "notebooks": _notebooks, "collect": _collect}
 
 
 def main(argv: list[str] | None = None) -> int:

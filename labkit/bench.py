@@ -57,3 +57,33 @@ def print_env_bench(result: dict[str, float], image_size: tuple[int, int]) -> No
     print(f"step    {result['step_ms']:7.1f} ms   ({1000 / result['step_ms']:6.1f} /s)  one move, incl. both views")
     print(f"render  {result['render_ms']:7.1f} ms   ({1000 / result['render_ms']:6.1f} /s)  one view, RGB + mask")
     print(f"episode {result['episode_ms']:7.1f} ms   (target <= 500 ms): reset + 4 actions + 5 observations")
+
+
+def bench_demos(n: int = 40, image_size: tuple[int, int] = (128, 256), n_distractors: int = 1,
+                workers: tuple[int, ...] = (1, 2)) -> dict[int, dict[str, float]]:
+    """Collect ``n`` demos into a temporary folder with each worker count; print demos/s and memory.
+
+    Includes everything a real run pays for (worker start-up, rendering, compression, fsync);
+    ``demos/s`` counts kept episodes over the wall time of the whole ``collect_demos`` call.
+    """
+    import tempfile
+    from pathlib import Path
+
+    from labkit.demos import collect_demos
+
+    results = {}
+    for w in workers:
+        with tempfile.TemporaryDirectory() as tmp:
+            summary = collect_demos(Path(tmp) / "demos", n, workers=w, n_distractors=n_distractors,
+                                    image_size=image_size).summary
+            size_mib = sum(f.stat().st_size for f in (Path(tmp) / "demos").iterdir()) / 2**20
+        results[w] = {"demos_per_s": summary.demos_per_s, "seconds": summary.seconds,
+                      "peak_rss_mib": max(summary.worker_peak_rss_mib), "mib_per_demo": size_mib / n}
+    h, w_ = image_size
+    print(f"demo collection benchmark at {h}x{w_}, {n} demos per run, {n_distractors} distractor(s)")
+    for w, r in results.items():
+        print(f"workers {w}: {r['demos_per_s']:5.2f} demos/s ({r['seconds']:.1f} s; 1000 demos in "
+              f"{1000 / r['demos_per_s'] / 60:.1f} min), peak RSS per worker {r['peak_rss_mib']:.0f} MiB, "
+              f"{r['mib_per_demo']:.2f} MiB on disk per demo")
+    print("target: >= 1.7 demos/s with 2 workers, < 1024 MiB per worker")
+    return results

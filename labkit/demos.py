@@ -1,0 +1,489 @@
+"""Stage 3: demonstrations from the oracle (paper §4, Algorithm 1), on disk and as a torch Dataset.
+
+Algorithm 1 rolls the oracle out until N episodes pass ``f_eval`` and drops the others. Here,
+*attempt* k (k = 0, 1, 2, …) is one oracle episode whose scene and oracle noise both come from
+:func:`episode_seed` (seed, k); the dataset is **the first N successful attempts in attempt
+order**. That definition is what makes the data independent of how it was computed:
+
+* any number of worker processes gives the same kept set (workers may run a few attempts past
+  the N-th success; those are discarded);
+* a run that stops (Ctrl-C, a kill, a crash, ``max_attempts``) and is started again on the same
+  folder only runs the attempts that are not on disk yet, and ends with exactly the data an
+  uninterrupted run keeps.
+
+Every file is written to a temporary name and moved into place with ``os.replace``, so a crash
+loses at most the episodes in flight. The on-disk format is described in ``data/README.md``.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import multiprocessing
+import os
+import time
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from labkit import __version__
+from labkit import episodes as ep
+from labkit import oracle as oracle_module
+from labkit.env import RENDERER, PutInEnv
+from labkit.episodes import (
+    ACTION_KEYS,
+    EPISODE_ARRAYS,
+    EPISODE_GLOB,
+    EPISODE_RE,
+    FORMAT_VERSION,
+    OBS_KEYS,
+    OBSERVATIONS_PER_EPISODE,
+    DemoFormatError,
+    episode_path,
+    episode_seed,
+    load_episode,
+)
+from labkit.oracle import ACTIONS_PER_EPISODE
+from labkit.progress import note, progress
+
+__all__ = [
+    "FORMAT_VERSION",
+    "OBSERVATIONS_PER_EPISODE",
+    "CollectionSummary",
+    "DemoDataset",
+    "DemoFormatError",
+    "SettingsMismatchError",
+    "collect_demos",
+    "episode_seed",
+]
+
+META_FILE = "meta.json"
+FAILED_FILE = "failed.json"
+#: Attempts queued per worker ahead of the one being waited for (keeps both cores busy).
+QUEUE_PER_WORKER = 2
+#: Env keyword arguments a dataset may be collected with (n_distractors is its own argument).
+ENV_SETTINGS = ("image_size", "action_budget", "move_step_budget")
+
+
+class SettingsMismatchError(ValueError):
+    """``collect_demos`` on a folder collected with other settings."""
+
+
+# --------------------------------------------------------------------------- settings / meta
+
+
+def _settings(seed: int, n_distractors: int, env_kwargs: dict[str, Any]) -> dict[str, Any]:
+    """Everything that decides what attempt k produces; a resumed run must match all of it."""
+    unknown = set(env_kwargs) - set(ENV_SETTINGS)
+    if unknown:
+        raise TypeError(f"unknown env setting(s) {sorted(unknown)}; valid: n_distractors, {', '.join(ENV_SETTINGS)}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    env = PutInEnv(n_distractors=n_distractors, **env_kwargs)  # validates the values
+    settings = {
+        "format_version": FORMAT_VERSION,
+        "seed": int(seed),
+        "n_distractors": env.n_distractors,
+        "image_size": list(env.image_size),
+        "action_budget": env.action_budget,
+        "move_step_budget": env.move_step_budget,
+        "renderer": RENDERER,
+        "oracle": {
+            "approach_height_m": oracle_module.APPROACH_HEIGHT_M,
+            "press_depth_m": oracle_module.PRESS_DEPTH_M,
+            "xy_noise_m": oracle_module.XY_NOISE_M,
+            "z_noise_m": oracle_module.Z_NOISE_M,
+            "yaw_noise_rad": oracle_module.YAW_NOISE_RAD,
+        },
+        "episode_seed": "numpy.random.SeedSequence([seed, attempt]).generate_state(1)[0]",
+    }
+    env.close()
+    return settings
+
+
+def _env_kwargs(settings: dict[str, Any]) -> dict[str, Any]:
+    kwargs = {key: settings[key] for key in ENV_SETTINGS}
+    kwargs["image_size"] = tuple(kwargs["image_size"])
+    return {"n_distractors": settings["n_distractors"], **kwargs}
+
+
+def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w", encoding="utf-8") as file:
+        json.dump(data, file, indent=2, sort_keys=True)
+        file.write("\n")
+        file.flush()
+        os.fsync(file.fileno())
+    os.replace(tmp, path)
+
+
+def read_meta(folder: str | Path) -> dict[str, Any]:
+    """The ``meta.json`` of a demonstration folder (errors name the file and say what to do)."""
+    path = Path(folder) / META_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"{path} not found: {folder} is not a demonstration folder "
+                                "(make one with labkit.collect_demos or `python -m labkit collect`)")
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8"))
+        meta["settings"]["format_version"]
+    except (ValueError, KeyError, TypeError) as error:
+        raise DemoFormatError(f"{path}: corrupt meta.json ({type(error).__name__}: {error})") from None
+    if meta["settings"]["format_version"] != FORMAT_VERSION:
+        raise DemoFormatError(f"{path}: format version {meta['settings']['format_version']}, this labkit reads "
+                              f"version {FORMAT_VERSION}; collect the data again into a new folder")
+    return meta
+
+
+def _differences(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
+    out = []
+    for key in sorted(set(old) | set(new)):
+        a, b = old.get(key, "<missing>"), new.get(key, "<missing>")
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _differences(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(f"{prefix}{key}: folder has {a!r}, this run asks for {b!r}")
+    return out
+
+
+def _read_failed(folder: Path) -> dict[int, str]:
+    path = folder / FAILED_FILE
+    if not path.exists():
+        return {}
+    try:
+        return {int(row["attempt"]): str(row["reason"]) for row in json.loads(path.read_text("utf-8"))["failed"]}
+    except (ValueError, KeyError, TypeError) as error:
+        raise DemoFormatError(f"{path}: corrupt record of failed attempts ({error}); delete it to "
+                              "re-run those attempts") from None
+
+
+def _write_failed(folder: Path, failed: dict[int, str], seed: int) -> None:
+    rows = [{"attempt": k, "seed": episode_seed(seed, k), "reason": failed[k]} for k in sorted(failed)]
+    _write_json_atomic(folder / FAILED_FILE, {"failed": rows})
+
+
+def _kept_on_disk(folder: Path) -> set[int]:
+    return {int(m.group(1)) for f in folder.glob(EPISODE_GLOB) if (m := EPISODE_RE.match(f.name))}
+
+
+def _remove_stale_temporaries(folder: Path) -> None:
+    """Temporary files of writes a crash interrupted (never visible under a real name)."""
+    for tmp in folder.glob(".*.tmp"):
+        tmp.unlink(missing_ok=True)
+
+
+# --------------------------------------------------------------------------- collection
+
+
+@dataclass
+class CollectionSummary:
+    """What a :func:`collect_demos` call did. ``line()`` is stable; ``timing_line()`` is not."""
+
+    path: str
+    n: int
+    kept: int
+    failed: int
+    attempts: int
+    new_attempts: int
+    seconds: float
+    workers: int
+    complete: bool
+    new_failed: int = 0
+    worker_peak_rss_mib: list[float] = field(default_factory=list)
+    failures: dict[int, str] = field(default_factory=dict)
+
+    @property
+    def demos_per_s(self) -> float:
+        """Kept episodes per second of this call, counting only attempts it ran itself."""
+        new_kept = self.new_attempts - self.new_failed
+        return new_kept / self.seconds if self.seconds > 0 else float("nan")
+
+    def line(self) -> str:
+        """Totals of the folder: the same whether the data was collected now or resumed."""
+        state = "complete" if self.complete else f"incomplete, run again to resume ({self.kept}/{self.n})"
+        return (f"{self.path}: {self.kept} demos kept, {self.failed} failed attempt(s) dropped, "
+                f"attempts 0..{self.attempts - 1} ({state})")
+
+    def timing_line(self) -> str:
+        """This call's work and speed (varies run to run)."""
+        rss = ", ".join(f"{m:.0f}" for m in self.worker_peak_rss_mib) or "-"
+        return (f"this run: {self.new_attempts} new attempt(s), {self.seconds:.1f} s, {self.demos_per_s:.2f} demos/s "
+                f"with {self.workers} worker(s); peak RSS per worker {rss} MiB")
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _attempt_results(todo: Iterator[int], env_kwargs: dict[str, Any], folder: Path, seed: int,
+                     workers: int, rss: dict[int, float]) -> Iterator[tuple[int, str | None]]:
+    """Results of the attempts ``todo`` yields, **in that order**, from ``workers`` processes."""
+    if workers == 1:
+        ep.init_worker(env_kwargs, str(folder), seed)
+        try:
+            for attempt in todo:
+                k, reason, pid, mib = ep.run_attempt(attempt)
+                rss[pid] = mib
+                yield k, reason
+        finally:
+            ep.close_worker()
+        return
+    # spawn: pybullet's C state does not survive fork reliably, and spawn works on every OS.
+    context = multiprocessing.get_context("spawn")
+    pool = context.Pool(workers, initializer=ep.init_worker, initargs=(env_kwargs, str(folder), seed))
+    pending: collections.deque = collections.deque()
+    try:
+        for attempt in todo:
+            pending.append(pool.apply_async(ep.run_attempt, (attempt,)))
+            if len(pending) < workers * QUEUE_PER_WORKER:
+                continue
+            yield _take(pending, rss)
+        while pending:
+            yield _take(pending, rss)
+    finally:
+        pool.terminate()  # attempts past the N-th success are not waited for
+        pool.join()
+
+
+def _take(pending: collections.deque, rss: dict[int, float]) -> tuple[int, str | None]:
+    k, reason, pid, mib = pending.popleft().get()
+    rss[pid] = max(mib, rss.get(pid, 0.0))
+    return k, reason
+
+
+def collect_demos(path: str | Path, n: int, seed: int = 0, workers: int = 1, n_distractors: int = 1,
+                  *, max_attempts: int | None = None, **env_kwargs: Any) -> DemoDataset:
+    """Algorithm 1: keep the first ``n`` successful oracle attempts in ``path``; resumable.
+
+    Args:
+        path: the dataset folder (created if missing). A folder that already holds data
+            collected with the same settings is resumed; other settings raise
+            :class:`SettingsMismatchError` naming each setting that differs.
+        n: how many successful episodes to keep (growing ``n`` on a finished folder extends it).
+        seed: attempt k uses :func:`episode_seed` (seed, k) for the scene and the oracle's noise.
+        workers: processes rolling out attempts; the kept data does not depend on it.
+        n_distractors: distractors per scene (0 to :data:`labkit.env.MAX_DISTRACTORS`).
+        max_attempts: stop after this many new attempts (a time box); run again to resume.
+        **env_kwargs: ``image_size``, ``action_budget``, ``move_step_budget`` of :class:`PutInEnv`.
+
+    Prints one stable summary line to stdout and the progress bar and timing to stderr;
+    the returned dataset's ``summary`` holds the figures.
+    """
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"n (episodes to keep) must be a positive integer, got {n!r}")
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    folder = Path(path)
+    settings = _settings(seed, n_distractors, env_kwargs)
+    folder.mkdir(parents=True, exist_ok=True)
+    meta_path = folder / META_FILE
+    if meta_path.exists():
+        old = read_meta(folder)
+        diffs = _differences(old["settings"], settings)
+        if diffs:
+            raise SettingsMismatchError(
+                f"{folder} was collected with other settings:\n  " + "\n  ".join(diffs)
+                + "\nuse those settings to resume it, or a new folder for the new ones")
+        if old["n"] > n:
+            raise ValueError(f"{folder} was collected for n={old['n']} episodes; n may grow on resume but "
+                             f"not shrink (got n={n}): load it with DemoDataset, or use a new folder")
+    elif any(folder.iterdir()):
+        raise FileExistsError(f"{folder} is not empty and has no {META_FILE}: not a demonstration folder; "
+                              "give an empty or new folder")
+    _remove_stale_temporaries(folder)
+    kept, failed = _kept_on_disk(folder), _read_failed(folder)
+    _write_json_atomic(meta_path, {"settings": settings, "n": int(n), "complete": False,
+                                   "labkit_version": __version__})
+
+    plan_kept: list[int] = []
+    attempt = 0
+
+    def todo() -> Iterator[int]:
+        """Attempts not yet decided on disk, in order (endless: the consumer stops it)."""
+        k = 0
+        while True:
+            if k not in kept and k not in failed:
+                yield k
+            k += 1
+
+    # walk attempts in order; decided ones come from disk, the rest from the workers
+    start = time.perf_counter()
+    rss: dict[int, float] = {}
+    new_attempts = new_failed = 0
+    results = None
+    bar = progress(total=n, desc="collecting demos", unit="demo")
+    try:
+        while len(plan_kept) < n:
+            if attempt in kept:
+                plan_kept.append(attempt)
+                bar.update(1)
+            elif attempt in failed:
+                pass
+            else:
+                if max_attempts is not None and new_attempts >= max_attempts:
+                    break
+                if results is None:
+                    results = _attempt_results(todo(), _env_kwargs(settings), folder, int(seed), int(workers), rss)
+                k, reason = next(results)
+                assert k == attempt, (k, attempt)
+                new_attempts += 1
+                if reason is None:
+                    kept.add(k)
+                    plan_kept.append(k)
+                    bar.update(1)
+                else:
+                    failed[k] = reason
+                    new_failed += 1
+                    _write_failed(folder, failed, int(seed))
+                    bar.set_postfix_str(f"{len(failed)} failed")
+            attempt += 1
+    finally:
+        if results is not None:
+            results.close()  # stops the workers
+        bar.close()
+    seconds = time.perf_counter() - start
+    complete = len(plan_kept) == n
+    if complete:
+        _discard_beyond(folder, plan_kept[-1], kept, failed, int(seed))
+        _write_json_atomic(meta_path, {"settings": settings, "n": int(n), "complete": True,
+                                       "labkit_version": __version__})
+    summary = CollectionSummary(
+        path=str(path), n=int(n), kept=len(plan_kept), failed=sum(1 for k in failed if k < attempt),
+        attempts=attempt, new_attempts=new_attempts, new_failed=new_failed, seconds=seconds,
+        workers=int(workers), complete=complete, worker_peak_rss_mib=sorted(rss.values()),
+        failures={k: v for k, v in sorted(failed.items()) if k < attempt},
+    )
+    print(summary.line())
+    note(summary.timing_line())
+    dataset = DemoDataset(folder)
+    dataset.summary = summary
+    return dataset
+
+
+def _discard_beyond(folder: Path, last: int, kept: set[int], failed: dict[int, str], seed: int) -> None:
+    """Drop what workers computed past the N-th success: it is not part of this dataset."""
+    for k in sorted(kept | _kept_on_disk(folder)):  # workers may have written some main never saw
+        if k > last:
+            episode_path(folder, k).unlink(missing_ok=True)
+    if any(k > last for k in failed):
+        _write_failed(folder, {k: v for k, v in failed.items() if k <= last}, seed)
+    _remove_stale_temporaries(folder)
+
+
+# --------------------------------------------------------------------------- loading
+
+
+class DemoDataset(Dataset):
+    """The transitions of a demonstration folder, all in memory, as torch tensors.
+
+    ``len(ds)`` is the number of transitions (4 per episode). ``ds[i]`` is a dict:
+
+    * ``rgb_top``, ``rgb_front``: uint8 ``(frames, H, W, 3)``; ``seg_top``, ``seg_front``: uint8
+      ``(frames, H, W)`` semantic ids. The last entry is the observation the action was taken
+      in; earlier entries are the frames before it, the episode's first frame repeated where
+      there are none (paper §3.3.2).
+    * ``ee_state``: float32 ``(2,)`` of that observation ([1, 0] empty, [0, 1] holding).
+    * ``pos`` float32 ``(3,)`` metres, ``rot`` float32 ``(4,)`` quaternion (x, y, z, w),
+      ``release`` float32 ``(1,)``: the oracle's action.
+    * ``instruction`` (str), ``episode``, ``step``, ``attempt`` (int64 scalars).
+
+    Every observation is stored **once** (``self.obs``, uint8); frame stacking is a table of
+    frame ids (``self.frame_index``, one row per transition), so ``frames=4`` costs the index
+    table, not four copies of the images.
+    """
+
+    summary: CollectionSummary | None = None
+
+    def __init__(self, path: str | Path, frames: int = 1) -> None:
+        if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:
+            raise ValueError(f"frames (observations stacked per item) must be a positive integer, got {frames!r}")
+        self.path = Path(path)
+        self.frames = int(frames)
+        self.meta = read_meta(self.path)
+        settings = self.meta["settings"]
+        height, width = settings["image_size"]
+        self.image_size = (int(height), int(width))
+        files = sorted(self.path.glob(EPISODE_GLOB))
+        files = [f for f in files if EPISODE_RE.match(f.name)]
+        if self.meta.get("complete"):
+            files = files[: self.meta["n"]]  # never more than a finished collection kept
+        n_ep = len(files)
+        self.obs: dict[str, np.ndarray] = {}
+        self.actions: dict[str, np.ndarray] = {}
+        for name in OBS_KEYS + ACTION_KEYS + ("pos_error_m", "physics_steps"):
+            dtype, shape = EPISODE_ARRAYS[name]
+            per = tuple({"H": height, "W": width}.get(d, d) for d in shape)
+            target = self.obs if name in OBS_KEYS else self.actions
+            target[name] = np.empty((n_ep * per[0], *per[1:]), dtype=dtype)
+        self.instructions: list[str] = []
+        self.attempts = np.empty(n_ep, np.int64)
+        self.seeds = np.empty(n_ep, np.int64)
+        for e, file in enumerate(files):
+            arrays = load_episode(file, height, width)
+            for store in (self.obs, self.actions):
+                for name, array in store.items():
+                    rows = len(arrays[name])
+                    array[e * rows:(e + 1) * rows] = arrays[name]
+            self.instructions.append(str(arrays["instruction"]))
+            self.attempts[e], self.seeds[e] = arrays["attempt"], arrays["seed"]
+        self.episodes = n_ep
+        self.frame_index = self._frame_index(n_ep, self.frames)
+
+    @staticmethod
+    def _frame_index(n_episodes: int, frames: int) -> np.ndarray:
+        """Row i: the ids in ``self.obs`` of the frames stacked for transition i, oldest first."""
+        step = np.arange(ACTIONS_PER_EPISODE)[:, None] + np.arange(-frames + 1, 1)[None, :]  # (4, frames)
+        within = np.clip(step, 0, None)  # the first frame repeated before the episode starts
+        base = np.arange(n_episodes)[:, None, None] * OBSERVATIONS_PER_EPISODE
+        return (base + within[None]).reshape(-1, frames).astype(np.int64)
+
+    def __len__(self) -> int:
+        return self.episodes * ACTIONS_PER_EPISODE
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        if not -len(self) <= index < len(self):
+            raise IndexError(f"transition {index} out of range for {len(self)} transitions")
+        index = int(index) % len(self)
+        episode, step = divmod(index, ACTIONS_PER_EPISODE)
+        ids = self.frame_index[index]
+        now = episode * OBSERVATIONS_PER_EPISODE + step
+        item: dict[str, Any] = {name: torch.from_numpy(self.obs[name][ids]) for name in OBS_KEYS[:4]}
+        item["ee_state"] = torch.from_numpy(self.obs["ee_state"][now].copy())
+        item["pos"] = torch.from_numpy(self.actions["action_pos"][index].copy())
+        item["rot"] = torch.from_numpy(self.actions["action_rot"][index].copy())
+        item["release"] = torch.tensor([float(self.actions["action_release"][index])], dtype=torch.float32)
+        item["instruction"] = self.instructions[episode]
+        item["episode"] = torch.tensor(episode, dtype=torch.int64)
+        item["step"] = torch.tensor(step, dtype=torch.int64)
+        item["attempt"] = torch.tensor(int(self.attempts[episode]), dtype=torch.int64)
+        return item
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held for observations and actions (the index table excluded)."""
+        return sum(a.nbytes for a in self.obs.values()) + sum(a.nbytes for a in self.actions.values())
+
+    def episode(self, e: int) -> tuple[list[dict[str, np.ndarray]], list[dict[str, np.ndarray]]]:
+        """Episode ``e`` as ``(observations, actions)`` (views, not copies), e.g. for a film strip."""
+        if not 0 <= e < self.episodes:
+            raise IndexError(f"episode {e} out of range for {self.episodes} episodes")
+        o, a = e * OBSERVATIONS_PER_EPISODE, e * ACTIONS_PER_EPISODE
+        observations = [{k: v[o + t] for k, v in self.obs.items()} for t in range(OBSERVATIONS_PER_EPISODE)]
+        actions = [{"pos": self.actions["action_pos"][a + t], "rot": self.actions["action_rot"][a + t],
+                    "release": self.actions["action_release"][a + t]} for t in range(ACTIONS_PER_EPISODE)]
+        return observations, actions
+
+    def actions_by_step(self) -> dict[str, np.ndarray]:
+        """The oracle's actions as (episodes, 4, …) arrays: ``pos``, ``rot``, ``release``."""
+        shape = (self.episodes, ACTIONS_PER_EPISODE)
+        return {"pos": self.actions["action_pos"].reshape(*shape, 3),
+                "rot": self.actions["action_rot"].reshape(*shape, 4),
+                "release": self.actions["action_release"].reshape(shape)}
+
+    def __repr__(self) -> str:
+        h, w = self.image_size
+        return (f"DemoDataset({str(self.path)!r}, frames={self.frames}): {self.episodes} episodes, "
+                f"{len(self)} transitions, {h}x{w} images, {self.nbytes / 2**20:.1f} MiB")
