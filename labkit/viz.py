@@ -111,3 +111,62 @@ def show_id_palette() -> Figure:
     ax.set_xticks(range(0, catalog.NUM_SEMANTIC_IDS, 2))
     ax.set_title(f"the {catalog.NUM_SEMANTIC_IDS} semantic ids (0 background, 1 robot, then every item)")
     return _finish(fig)
+
+
+def _yaw_deg(rot_xyzw: np.ndarray) -> np.ndarray:
+    """Turn about the vertical of tip orientations that point down (the oracle's kind), degrees."""
+    rot = np.asarray(rot_xyzw, dtype=float)
+    return np.degrees(2.0 * np.arctan2(rot[..., 1], rot[..., 0]))
+
+
+def action_distributions(actions: Mapping[str, np.ndarray], step_names: Sequence[str] | None = None) -> Figure:
+    """Histograms of the oracle's actions, one color per step of the episode.
+
+    ``actions`` holds ``pos`` (episodes × steps × 3, metres), ``rot`` (episodes × steps × 4,
+    x y z w) and ``release`` (episodes × steps), as :meth:`labkit.DemoDataset.actions_by_step`
+    returns them. Positions and the tip's yaw are histograms; release is the fraction per step.
+    """
+    pos, rot, release = (np.asarray(actions[k]) for k in ("pos", "rot", "release"))
+    steps = pos.shape[1]
+    names = list(step_names) if step_names else [f"action {t + 1}" for t in range(steps)]
+    colors = plt.cm.viridis(np.linspace(0.0, 0.9, steps))
+    fig, axes = plt.subplots(1, 5, figsize=(15, 3.0), constrained_layout=True)
+    panels = [(pos[..., 0], "x (m)"), (pos[..., 1], "y (m)"), (pos[..., 2], "z (m)"), (_yaw_deg(rot), "yaw (deg)")]
+    for ax, (values, label) in zip(axes, panels):
+        bins = np.histogram_bin_edges(values, bins=24)
+        for t in range(steps):
+            ax.hist(values[:, t], bins=bins, color=colors[t], alpha=0.75, label=names[t])
+        ax.set_xlabel(label)
+    axes[0].set_ylabel("actions")
+    axes[3].legend(fontsize=7, frameon=False)
+    axes[4].bar(range(steps), release.mean(axis=0), color=colors)
+    axes[4].set_xticks(range(steps), [str(t + 1) for t in range(steps)])
+    axes[4].set_ylim(0.0, 1.05)
+    axes[4].set_xlabel("action")
+    axes[4].set_title("release = 1 (fraction)", fontsize=9)
+    fig.suptitle(f"oracle actions over {pos.shape[0]} episodes")
+    return _finish(fig)
+
+
+def instruction_coverage(instructions: Sequence[str]) -> Figure:
+    """How often each object and each container of Table 1 is named: two color × shape heatmaps."""
+    picks = np.zeros((len(catalog.OBJECT_COLORS), len(catalog.OBJECT_SHAPES)), int)
+    places = np.zeros((len(catalog.CONTAINER_COLORS), len(catalog.CONTAINER_SHAPES)), int)
+    for text in instructions:
+        parsed = catalog.parse_instruction(text)
+        picks[catalog.OBJECT_COLORS.index(parsed.pick[0]), catalog.OBJECT_SHAPES.index(parsed.pick[1])] += 1
+        places[catalog.CONTAINER_COLORS.index(parsed.place[0]), catalog.CONTAINER_SHAPES.index(parsed.place[1])] += 1
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.6), constrained_layout=True)
+    tables = [(picks, catalog.OBJECT_COLORS, catalog.OBJECT_SHAPES, "object to move"),
+              (places, catalog.CONTAINER_COLORS, catalog.CONTAINER_SHAPES, "container")]
+    for ax, (counts, colors, shapes, role) in zip(axes, tables):
+        image = ax.imshow(counts, cmap="Blues", vmin=0)
+        ax.set_xticks(range(len(shapes)), shapes, rotation=30, fontsize=8)
+        ax.set_yticks(range(len(colors)), colors, fontsize=8)
+        for (r, c), value in np.ndenumerate(counts):
+            ax.text(c, r, str(value), ha="center", va="center", fontsize=8,
+                    color="white" if value > counts.max() / 2 else "black")
+        ax.set_title(f"{role}: {int((counts > 0).sum())}/{counts.size} named")
+        fig.colorbar(image, ax=ax, shrink=0.8)
+    fig.suptitle(f"instruction coverage over {len(instructions)} episodes")
+    return _finish(fig)
