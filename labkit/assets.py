@@ -16,12 +16,12 @@ from __future__ import annotations
 import hashlib
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from labkit.atomic import write_text
 from labkit.catalog import CONTAINER_SHAPES, OBJECT_SHAPES, RGBA
 from labkit.kinematics import SUCTION_TOOL_LENGTH_M, UR5_DH
 
@@ -137,10 +137,7 @@ class _Writer:
             target = folder / name
             if target.exists() and target.read_text() == text:
                 continue
-            fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.")
-            with os.fdopen(fd, "w") as f:
-                f.write(text)
-            os.replace(tmp, target)
+            write_text(target, text)
 
 
 def _object_shape(shape: str, w: _Writer) -> tuple[ShapeInfo, list[str], list[str] | None]:

@@ -11,14 +11,13 @@ demonstrations were collected with.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
+from labkit.atomic import atomic_write
 from labkit.env import PutInEnv
 
 #: Base seed of the validation episodes a training run selects checkpoints on.
@@ -50,14 +49,8 @@ class Rollout:
         header = {"instruction": self.instruction, "seed": self.seed, "success": self.success,
                   "failure": self.failure, "infos": self.infos}
         arrays["header"] = np.array(json.dumps(header))
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
-        os.close(fd)
-        try:
-            np.savez_compressed(tmp, **arrays)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        with atomic_write(path) as file:
+            np.savez_compressed(file, **arrays)
         return path
 
     @classmethod

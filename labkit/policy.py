@@ -206,24 +206,16 @@ class Policy(nn.Module):
 
     def save(self, path: str | Path, half: bool = False, extra: dict[str, Any] | None = None) -> Path:
         """Write a checkpoint (weights, config, labkit version) atomically; ``half`` stores fp16 weights."""
-        import os
-        import tempfile
-
         import labkit
+        from labkit.atomic import atomic_write
 
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         state = {k: (v.half() if half and v.is_floating_point() else v) for k, v in self.state_dict().items()}
         payload = {"format": CHECKPOINT_FORMAT, "labkit_version": labkit.__version__,
                    "config": dataclasses.asdict(self.config), "state_dict": state, "extra": extra or {}}
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-        os.close(fd)
-        try:
-            torch.save(payload, tmp)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        with atomic_write(path) as file:
+            torch.save(payload, file)
         return path
 
 

@@ -17,8 +17,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +25,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from labkit.atomic import write_text
 from labkit.evaluation import VALIDATION_SEED, evaluate
 from labkit.policy import CheckpointError, Policy, PolicyConfig, bc_loss, get_config, load_policy, normalize_pos
 from labkit.progress import progress
@@ -103,13 +102,6 @@ def _batch(ds, index: np.ndarray, language: torch.Tensor, episode_of: np.ndarray
 
 def _fingerprint(ds) -> dict[str, Any]:
     return {"path_meta": ds.meta.get("settings"), "episodes": ds.episodes, "seed": ds.meta.get("seed")}
-
-
-def _write_json(path: Path, data: Any) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=1)
-    os.replace(tmp, path)
 
 
 def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_every: int | None = None,
@@ -189,7 +181,8 @@ def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_e
             state = {"epoch": epoch, "history": history, "best": best, "settings": settings,
                      "optimizer": optimizer.state_dict(), "schedule": schedule.state_dict()}
             policy.save(out_dir / "last.pt", extra=state)
-            _write_json(out_dir / "history.json", {"settings": settings, "history": history, "best_success": best})
+            write_text(out_dir / "history.json",
+                       json.dumps({"settings": settings, "history": history, "best_success": best}, indent=1) + "\n")
         bar.update(1)
         bar.set_postfix(loss=f"{sums['loss']:.4f}", **({"success": record["success_rate"]} if "success_rate" in record else {}))
     bar.close()
