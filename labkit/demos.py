@@ -20,7 +20,6 @@ from __future__ import annotations
 import collections
 import json
 import multiprocessing
-import os
 import time
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
@@ -34,6 +33,7 @@ from torch.utils.data import Dataset
 from labkit import __version__
 from labkit import episodes as ep
 from labkit import oracle as oracle_module
+from labkit.atomic import write_text
 from labkit.env import RENDERER, PutInEnv
 from labkit.episodes import (
     ACTION_KEYS,
@@ -113,13 +113,7 @@ def _env_kwargs(settings: dict[str, Any]) -> dict[str, Any]:
 
 
 def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w", encoding="utf-8") as file:
-        json.dump(data, file, indent=2, sort_keys=True)
-        file.write("\n")
-        file.flush()
-        os.fsync(file.fileno())
-    os.replace(tmp, path)
+    write_text(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
 
 
 def read_meta(folder: str | Path) -> dict[str, Any]:

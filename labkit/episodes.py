@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from labkit.atomic import atomic_write
 from labkit.env import PutInEnv
 from labkit.oracle import ACTIONS_PER_EPISODE, run_episode
 
@@ -72,23 +73,14 @@ def episode_path(folder: Path, attempt: int) -> Path:
 
 def write_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
     """An ``.npz`` that ``numpy.load`` reads, with fixed timestamps, written atomically."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as raw:
-            with zipfile.ZipFile(raw, "w", allowZip64=True) as archive:
-                for key in sorted(arrays):
-                    buffer = io.BytesIO()
-                    np.lib.format.write_array(buffer, np.asarray(arrays[key], order="C"), allow_pickle=False)
-                    info = zipfile.ZipInfo(f"{key}.npy", date_time=ZIP_EPOCH)
-                    info.external_attr = 0o644 << 16
-                    archive.writestr(info, buffer.getvalue(), compress_type=zipfile.ZIP_DEFLATED,
-                                     compresslevel=ZIP_COMPRESS_LEVEL)
-            raw.flush()
-            os.fsync(raw.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_write(path) as raw, zipfile.ZipFile(raw, "w", allowZip64=True) as archive:
+        for key in sorted(arrays):
+            buffer = io.BytesIO()
+            np.lib.format.write_array(buffer, np.asarray(arrays[key], order="C"), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{key}.npy", date_time=ZIP_EPOCH)
+            info.external_attr = 0o644 << 16
+            archive.writestr(info, buffer.getvalue(), compress_type=zipfile.ZIP_DEFLATED,
+                             compresslevel=ZIP_COMPRESS_LEVEL)
 
 
 def episode_arrays(observations: list[dict], actions: list[dict], infos: list[dict],
