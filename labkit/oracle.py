@@ -32,6 +32,8 @@ Z_NOISE_M = 0.003
 #: Standard deviation of the yaw noise on the (otherwise straight down) tip orientation.
 YAW_NOISE_RAD = 0.05
 ACTIONS_PER_EPISODE = 4
+#: What each of the four actions does, for captions and printouts.
+STEP_NAMES = ("above the object", "down onto it", "above the container", "into it, release")
 
 
 def yaw_quat(yaw_rad: float) -> np.ndarray:
@@ -62,16 +64,7 @@ class Oracle:
         """The next action: ``{"pos", "rot", "release"}`` for the current episode."""
         env = self.env
         step = env._action_count if info is None else int(info["actions"])
-        pick, place = env.instruction.pick, env.instruction.place
-        up = np.array([0.0, 0.0, APPROACH_HEIGHT_M])
-        if step == 0:
-            target, release = env.grasp_point(pick) + up, 0
-        elif step == 1:
-            target, release = env.grasp_point(pick) - [0.0, 0.0, PRESS_DEPTH_M], 0
-        elif step == 2:
-            target, release = env.drop_point(place, pick) + up, 0
-        else:
-            target, release = env.drop_point(place, pick), 1
+        target, release = waypoint(env, step)
         target = self._noisy(target)
         if step == 1:
             target[2] = max(target[2], 0.0)
@@ -81,6 +74,27 @@ class Oracle:
             "rot": yaw_quat(float(self.rng.normal(0.0, YAW_NOISE_RAD))).astype(np.float32),
             "release": release,
         }
+
+
+def waypoint(env: PutInEnv, step: int) -> tuple[np.ndarray, int]:
+    """The noiseless tip target (metres, world frame) of action ``step`` and its release flag.
+
+    Read from the true poses at the moment of the call, so the plan follows an object that
+    moved (the drop point is computed once the object hangs from the cup). Steps past the
+    fourth repeat the release.
+    """
+    if step < 0:
+        raise ValueError(f"step counts actions from 0, got {step}")
+    env = env.unwrapped  # type: ignore[assignment]
+    pick, place = env.instruction.pick, env.instruction.place
+    up = np.array([0.0, 0.0, APPROACH_HEIGHT_M])
+    if step == 0:
+        return env.grasp_point(pick) + up, 0
+    if step == 1:
+        return env.grasp_point(pick) - [0.0, 0.0, PRESS_DEPTH_M], 0
+    if step == 2:
+        return env.drop_point(place, pick) + up, 0
+    return env.drop_point(place, pick), 1
 
 
 def run_episode(env: gym.Env, seed: int, oracle: Oracle | None = None, options: dict[str, Any] | None = None):
