@@ -64,6 +64,8 @@ __all__ = [
 
 META_FILE = "meta.json"
 FAILED_FILE = "failed.json"
+#: Demonstrations notebook 03 collects (a few seconds at the default image size).
+QUICK_DEMOS = 20
 #: Attempts queued per worker ahead of the one being waited for (keeps both cores busy).
 QUEUE_PER_WORKER = 2
 #: Env keyword arguments a dataset may be collected with (n_distractors is its own argument).
@@ -171,6 +173,27 @@ def _remove_stale_temporaries(folder: Path) -> None:
 
 
 # --------------------------------------------------------------------------- collection
+
+
+def algorithm_1(env: PutInEnv, n: int, seed: int = 0) -> tuple[list[tuple[int, list, list]], list[int]]:
+    """Algorithm 1 as the paper writes it: one process, in memory, nothing saved.
+
+    Returns ``(kept, failed)``: ``kept`` the first ``n`` successful attempts as
+    ``(attempt, observations, actions)``, ``failed`` the attempt indices ``f_eval`` rejected.
+    :func:`collect_demos` runs the same loop, keeps the same attempts, and adds files, resuming
+    and workers.
+    """
+    kept: list[tuple[int, list, list]] = []
+    failed: list[int] = []
+    attempt = 0
+    while len(kept) < n:
+        observations, actions, infos = ep.run_episode(env, seed=episode_seed(seed, attempt))
+        if ep.failure_reason(actions, infos) is None:
+            kept.append((attempt, observations, actions))
+        else:
+            failed.append(attempt)
+        attempt += 1
+    return kept, failed
 
 
 @dataclass

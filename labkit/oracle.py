@@ -34,6 +34,10 @@ YAW_NOISE_RAD = 0.05
 ACTIONS_PER_EPISODE = 4
 #: What each of the four actions does, for captions and printouts.
 STEP_NAMES = ("above the object", "down onto it", "above the container", "into it, release")
+#: Success the oracle must reach (SPEC, issue 3), by number of distractors.
+REQUIRED_SUCCESS = {1: 0.97, 3: 0.90}
+#: Seeded episodes for a quick success-rate estimate (notebook 02, about 10 s); tests use 100.
+QUICK_EPISODES = 40
 
 
 def yaw_quat(yaw_rad: float) -> np.ndarray:
@@ -95,6 +99,14 @@ def waypoint(env: PutInEnv, step: int) -> tuple[np.ndarray, int]:
     if step == 2:
         return env.drop_point(place, pick) + up, 0
     return env.drop_point(place, pick), 1
+
+
+def describe_action(action: dict[str, Any]) -> str:
+    """One line for people: the tip target in metres, its yaw in degrees, and the release flag."""
+    x, y, z = np.asarray(action["pos"], dtype=float)
+    rot = np.asarray(action["rot"], dtype=float)
+    yaw_deg = np.degrees(2.0 * np.arctan2(rot[1], rot[0]))  # the oracle's tips point down (yaw_quat)
+    return f"pos ({x:.3f}, {y:.3f}, {z:.3f}) m, yaw {yaw_deg:+.1f} deg, release {int(action['release'])}"
 
 
 def run_episode(env: gym.Env, seed: int, oracle: Oracle | None = None, options: dict[str, Any] | None = None):

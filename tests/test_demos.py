@@ -214,3 +214,15 @@ def test_index_errors_and_bad_frames(reference):
         ds[len(ds)]
     with pytest.raises(ValueError, match="frames"):
         DemoDataset(reference, frames=0)
+
+
+def test_collect_demos_keeps_what_the_textbook_loop_keeps(reference):
+    env = labkit.PutInEnv(image_size=SMALL)
+    kept, failed = labkit.demos.algorithm_1(env, N, seed=0)
+    env.close()
+    ds = DemoDataset(reference)
+    assert [k for k, *_ in kept] == ds.attempts.tolist()
+    for e, (_, observations, actions) in enumerate(kept):
+        stored_obs, stored_actions = ds.episode(e)
+        assert all(np.array_equal(o["rgb_front"], s["rgb_front"]) for o, s in zip(observations, stored_obs))
+        assert all(np.array_equal(a["pos"], s["pos"]) for a, s in zip(actions, stored_actions))

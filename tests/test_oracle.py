@@ -5,14 +5,14 @@ import pytest
 
 from labkit import Oracle
 from labkit.env import PutInEnv
-from labkit.oracle import ACTIONS_PER_EPISODE, run_episode, success_rate
+from labkit.oracle import ACTIONS_PER_EPISODE, REQUIRED_SUCCESS, describe_action, run_episode, success_rate
 
 #: Rendering does not change the physics, so small images make these checks fast.
 SMALL_IMAGES = (32, 64)
 EPISODES = 100
 
 
-@pytest.mark.parametrize("n_distractors, floor", [(1, 0.97), (3, 0.90)])
+@pytest.mark.parametrize("n_distractors, floor", sorted(REQUIRED_SUCCESS.items()))
 def test_oracle_success_rate(n_distractors, floor):
     rate = success_rate(EPISODES, n_distractors=n_distractors, seed=0, image_size=SMALL_IMAGES)
     assert rate >= floor, f"oracle success {rate:.0%} with {n_distractors} distractor(s), need {floor:.0%}"
@@ -33,6 +33,7 @@ def test_episode_is_four_actions_five_observations_of_the_policy_action_type(env
     assert [int(a["release"]) for a in actions] == [0, 0, 0, 1]
     assert [o["ee_state"].tolist() for o in observations] == [[1, 0], [1, 0], [0, 1], [0, 1], [1, 0]]
     assert infos[-1]["success"] == env.is_success()  # f_eval is the env's own success test
+    assert describe_action(actions[3]).endswith("release 1")
 
 
 def test_same_seed_same_actions_other_seed_other_noise(env):
