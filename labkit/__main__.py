@@ -109,7 +109,63 @@ def _notebooks(argv: list[str]) -> int:
     return coursekit.main(argv)
 
 
-COMMANDS = {"bench": _bench, "rollout": _rollout, "notebooks": _notebooks, "collect": _collect}
+def _train(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="python -m labkit train",
+                                     description="Behavioural cloning on collected demonstrations (resumes in --out).")
+    parser.add_argument("--data", required=True, help="a folder written by `python -m labkit collect`")
+    parser.add_argument("--config", required=True, choices=["ours", "no_embedding", "no_stacking"])
+    parser.add_argument("--out", required=True, help="run folder: last.pt, best.pt, history.json")
+    parser.add_argument("--recipe", default="cpu", choices=["cpu", "paper"])
+    parser.add_argument("--epochs", type=int, help="default: the recipe's")
+    parser.add_argument("--eval-every", type=int, help="epochs between validation rollouts (0: none)")
+    parser.add_argument("--eval-episodes", type=int, default=40)
+    parser.add_argument("--distractors", type=int, default=1)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    from labkit.training import train
+
+    result = train(args.config, args.data, epochs=args.epochs, eval_every=args.eval_every,
+                   eval_episodes=args.eval_episodes, seed=args.seed, out=args.out, recipe=args.recipe,
+                   n_distractors=args.distractors)
+    for epoch, rate in result.success_history:
+        print(f"epoch {epoch}: validation success {rate:.2f}")
+    print(f"checkpoints: {args.out}/last.pt, {args.out}/best.pt")
+    return 0
+
+
+def _evaluate(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="python -m labkit evaluate",
+                                     description="Roll a trained policy out; the last line is its success rate.")
+    parser.add_argument("--checkpoint", required=True)
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--seed", type=int, default=1234, help="episodes use seeds S, S+1, ...")
+    parser.add_argument("--distractors", type=int, default=1)
+    parser.add_argument("--json", metavar="OUT", help="also write the result as JSON")
+    args = parser.parse_args(argv)
+    import json
+
+    from labkit.evaluation import as_json, evaluate, summary_line
+    from labkit.policy import CheckpointError, load_policy
+
+    try:
+        policy = load_policy(args.checkpoint)
+    except (FileNotFoundError, CheckpointError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    result = evaluate(policy, episodes=args.episodes, seed=args.seed, n_distractors=args.distractors,
+                      keep_rollouts=False)
+    if args.json:
+        from labkit.atomic import write_text
+
+        write_text(args.json, json.dumps(as_json(result), indent=1) + "\n")
+    print(summary_line(result))
+    return 0
+
+
+COMMANDS = {
+    "rollout": _rollout, "collect": _collect, "train": _train, "evaluate": _evaluate,
+    "bench": _bench, "notebooks": _notebooks,
+}
 
 
 def main(argv: list[str] | None = None) -> int:

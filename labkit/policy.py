@@ -160,8 +160,7 @@ class Policy(nn.Module):
         """Predict pos (workspace units), rot (raw quaternion) and release from a batch."""
         views = [self.view_input(batch[f"rgb_{v}"], batch.get(f"seg_{v}")) for v in VIEWS]
         b = views[0].shape[0]
-        images = torch.cat(views, dim=0).contiguous(memory_format=torch.channels_last)
-        features = self.trunk(images)  # one shared trunk, both views in one pass
+        features = self.trunk(torch.cat(views, dim=0))  # one shared trunk, both views in one pass
         features = torch.cat([features[:b], features[b:]], dim=1)
         fused = torch.cat([features, batch["language"].to(features), batch["ee_state"].to(features)], dim=1)
         out = self.head(fused)

@@ -121,7 +121,7 @@ def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_e
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     use_bf16 = recipe.precision == "bf16" or (recipe.precision == "auto" and bf16_available(dev))
     torch.manual_seed(seed)
-    policy = Policy(config).to(dev).to(memory_format=torch.channels_last)
+    policy = Policy(config).to(dev)  # channels_last measured slower with bf16 autocast on this CPU
     optimizer = torch.optim.Adam(policy.parameters(), lr=recipe.lr)
     steps_per_epoch = math.ceil(len(ds) / recipe.batch_size)
     total_steps = max(1, epochs * steps_per_epoch)
