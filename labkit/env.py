@@ -183,6 +183,9 @@ class PutInEnv(gym.Env):
             raise ValueError(f"image_size is (height, width), each 16..1024 pixels, got {image_size!r}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        for name, value in (("action_budget", action_budget), ("move_step_budget", move_step_budget)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{name} must be a positive integer (a count, never a time), got {value!r}")
         self.n_distractors = int(n_distractors)
         self.image_size = (int(height), int(width))
         self.action_budget = int(action_budget)
@@ -213,6 +216,7 @@ class PutInEnv(gym.Env):
         self._robot = -1
         self._items: dict[Item, int] = {}
         self._instruction: Instruction | None = None
+        self._action_count = 0
         self._last_obs: dict[str, np.ndarray] | None = None
 
     # ----------------------------------------------------------------- Gymnasium API
@@ -236,7 +240,14 @@ class PutInEnv(gym.Env):
         return obs, self._info(success=False, failure=None, reached=True, pos_error_m=0.0, steps=0)
 
     def step(self, action: dict[str, Any]):
-        """Move the tip to ``action['pos'], action['rot']``; release if asked."""
+        """Move the tip to ``action['pos'], action['rot']``; release if asked.
+
+        ``info`` holds ``instruction``, ``success`` (``f_eval``), ``failure``
+        (why the episode failed early, else None), ``holding`` (the item on the
+        cup, else None), ``reached`` (the tip ended within :data:`POS_TOLERANCE_M`
+        of ``pos``, or gripped on the way), ``pos_error_m``, ``physics_steps``
+        used by this action and ``actions`` taken so far.
+        """
         if self._instruction is None:
             raise RuntimeError("call reset() before step()")
         pos, quat, release = self._validate(action)
@@ -296,6 +307,11 @@ class PutInEnv(gym.Env):
     def items(self) -> tuple[Item, ...]:
         """The items in the scene: the object, the container, then the distractors."""
         return tuple(self._items)
+
+    @property
+    def actions_taken(self) -> int:
+        """Actions stepped since the last reset."""
+        return self._action_count
 
     @property
     def holding(self) -> Item | None:

@@ -67,7 +67,7 @@ class Oracle:
     def act(self, obs: dict[str, np.ndarray] | None = None, info: dict[str, Any] | None = None) -> dict[str, Any]:
         """The next action: ``{"pos", "rot", "release"}`` for the current episode."""
         env = self.env
-        step = env._action_count if info is None else int(info["actions"])
+        step = env.actions_taken if info is None else int(info["actions"])
         target, release = waypoint(env, step)
         target = self._noisy(target)
         if step == 1:

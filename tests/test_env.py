@@ -309,6 +309,12 @@ def test_step_before_reset_and_close_twice():
     env.close()
 
 
+@pytest.mark.parametrize("kwargs", [{"action_budget": 0}, {"move_step_budget": -5}, {"move_step_budget": 2.5}])
+def test_bad_budgets(kwargs):
+    with pytest.raises(ValueError, match="positive integer"):
+        PutInEnv(**kwargs)
+
+
 def test_bad_image_size_and_render_mode():
     with pytest.raises(ValueError, match="image_size"):
         PutInEnv(image_size=(0, 256))
