@@ -227,6 +227,8 @@ class CollectionSummary:
 
     def timing_line(self) -> str:
         """This call's work and speed (varies run to run)."""
+        if self.new_attempts == 0:
+            return "this run: nothing new to roll out (everything needed was on disk)"
         rss = ", ".join(f"{m:.0f}" for m in self.worker_peak_rss_mib) or "-"
         return (f"this run: {self.new_attempts} new attempt(s), {self.seconds:.1f} s, {self.demos_per_s:.2f} demos/s "
                 f"with {self.workers} worker(s); peak RSS per worker {rss} MiB")
