@@ -92,10 +92,10 @@ def _collect(argv: list[str]) -> int:
     parser.add_argument("--image-size", type=_image_size, default=(128, 256), metavar="HxW",
                         help="camera image size (default: 128x256)")
     args = parser.parse_args(argv)
-    from labkit.demos import DemoFormatError, SettingsMismatchError, collect_demos
+    from labkit.demos import DemoFormatError, SettingsMismatchError, collect
 
     try:
-        collect_demos(args.out, args.n, seed=args.seed, workers=args.workers, n_distractors=args.distractors,
+        collect(args.out, args.n, seed=args.seed, workers=args.workers, n_distractors=args.distractors,
                       image_size=args.image_size)
     except (SettingsMismatchError, DemoFormatError, FileExistsError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)

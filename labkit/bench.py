@@ -69,13 +69,13 @@ def bench_demos(n: int = 40, image_size: tuple[int, int] = (128, 256), n_distrac
     import tempfile
     from pathlib import Path
 
-    from labkit.demos import collect_demos
+    from labkit.demos import collect
 
     results = {}
     for w in workers:
         with tempfile.TemporaryDirectory() as tmp:
-            summary = collect_demos(Path(tmp) / "demos", n, workers=w, n_distractors=n_distractors,
-                                    image_size=image_size).summary
+            summary = collect(Path(tmp) / "demos", n, workers=w, n_distractors=n_distractors,
+                              image_size=image_size)
             size_mib = sum(f.stat().st_size for f in (Path(tmp) / "demos").iterdir()) / 2**20
         results[w] = {"demos_per_s": summary.demos_per_s, "seconds": summary.seconds,
                       "peak_rss_mib": max(summary.worker_peak_rss_mib), "mib_per_demo": size_mib / n}

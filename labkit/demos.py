@@ -58,6 +58,7 @@ __all__ = [
     "DemoDataset",
     "DemoFormatError",
     "SettingsMismatchError",
+    "collect",
     "collect_demos",
     "episode_seed",
 ]
@@ -275,7 +276,22 @@ def _take(pending: collections.deque, rss: dict[int, float]) -> tuple[int, str |
 
 def collect_demos(path: str | Path, n: int, seed: int = 0, workers: int = 1, n_distractors: int = 1,
                   *, max_attempts: int | None = None, **env_kwargs: Any) -> DemoDataset:
+    """Algorithm 1 into ``path`` (see :func:`collect`), then the folder loaded as a :class:`DemoDataset`.
+
+    The dataset's ``summary`` is the :class:`CollectionSummary` of the run.
+    """
+    summary = collect(path, n, seed=seed, workers=workers, n_distractors=n_distractors,
+                      max_attempts=max_attempts, **env_kwargs)
+    dataset = DemoDataset(path)
+    dataset.summary = summary
+    return dataset
+
+
+def collect(path: str | Path, n: int, seed: int = 0, workers: int = 1, n_distractors: int = 1,
+            *, max_attempts: int | None = None, **env_kwargs: Any) -> CollectionSummary:
     """Algorithm 1: keep the first ``n`` successful oracle attempts in ``path``; resumable.
+
+    Writes files only (the command line uses it: no need to load 1.3 GB at the end).
 
     Args:
         path: the dataset folder (created if missing). A folder that already holds data
@@ -288,8 +304,8 @@ def collect_demos(path: str | Path, n: int, seed: int = 0, workers: int = 1, n_d
         max_attempts: stop after this many new attempts (a time box); run again to resume.
         **env_kwargs: ``image_size``, ``action_budget``, ``move_step_budget`` of :class:`PutInEnv`.
 
-    Prints one stable summary line to stdout and the progress bar and timing to stderr;
-    the returned dataset's ``summary`` holds the figures.
+    Prints one stable summary line to stdout and the progress bar and timing to stderr, and
+    returns the figures.
     """
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ValueError(f"n (episodes to keep) must be a positive integer, got {n!r}")
@@ -377,9 +393,7 @@ def collect_demos(path: str | Path, n: int, seed: int = 0, workers: int = 1, n_d
     )
     print(summary.line())
     note(summary.timing_line())
-    dataset = DemoDataset(folder)
-    dataset.summary = summary
-    return dataset
+    return summary
 
 
 def _discard_beyond(folder: Path, last: int, kept: set[int], failed: dict[int, str], seed: int) -> None:
