@@ -96,7 +96,7 @@ def _collect(argv: list[str]) -> int:
 
     try:
         collect(args.out, args.n, seed=args.seed, workers=args.workers, n_distractors=args.distractors,
-                      image_size=args.image_size)
+                image_size=args.image_size)
     except (SettingsMismatchError, DemoFormatError, FileExistsError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
