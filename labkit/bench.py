@@ -85,5 +85,6 @@ def bench_demos(n: int = 40, image_size: tuple[int, int] = (128, 256), n_distrac
         print(f"workers {w}: {r['demos_per_s']:5.2f} demos/s ({r['seconds']:.1f} s; 1000 demos in "
               f"{1000 / r['demos_per_s'] / 60:.1f} min), peak RSS per worker {r['peak_rss_mib']:.0f} MiB, "
               f"{r['mib_per_demo']:.2f} MiB on disk per demo")
+    print("workers 1 runs in this process, so its memory includes torch; workers 2 are spawned processes")
     print("target: >= 1.7 demos/s with 2 workers, < 1024 MiB per worker")
     return results

@@ -226,3 +226,15 @@ def test_collect_demos_keeps_what_the_textbook_loop_keeps(reference):
         stored_obs, stored_actions = ds.episode(e)
         assert all(np.array_equal(o["rgb_front"], s["rgb_front"]) for o, s in zip(observations, stored_obs))
         assert all(np.array_equal(a["pos"], s["pos"]) for a, s in zip(actions, stored_actions))
+
+
+def test_cli_collects_and_refuses_other_settings(reference, tmp_path, capsys):
+    from labkit.__main__ import main
+
+    shutil.copytree(reference, tmp_path / "d")
+    size = "x".join(map(str, SMALL))
+    assert main(["collect", "--n", str(N), "--out", str(tmp_path / "d"), "--image-size", size]) == 0
+    assert f"{N} demos kept" in capsys.readouterr().out
+    assert main(["collect", "--n", str(N), "--out", str(tmp_path / "d"), "--image-size", size,
+                 "--distractors", "2"]) == 1
+    assert "n_distractors: folder has 1, this run asks for 2" in capsys.readouterr().err
