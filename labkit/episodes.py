@@ -85,6 +85,7 @@ def write_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
 
 def episode_arrays(observations: list[dict], actions: list[dict], infos: list[dict],
                     attempt: int, seed: int) -> dict[str, np.ndarray]:
+    """The arrays of one episode file (:data:`EPISODE_ARRAYS`) from a :func:`run_episode` result."""
     arrays = {key: np.stack([obs[key] for obs in observations]) for key in OBS_KEYS}
     arrays["action_pos"] = np.stack([np.asarray(a["pos"], np.float32) for a in actions])
     arrays["action_rot"] = np.stack([np.asarray(a["rot"], np.float32) for a in actions])
@@ -98,6 +99,7 @@ def episode_arrays(observations: list[dict], actions: list[dict], infos: list[di
 
 
 def failure_reason(actions: list[dict], infos: list[dict]) -> str | None:
+    """Why an oracle episode is not kept (``None``: keep it). Kept episodes have exactly 4 actions."""
     last = infos[-1]
     if last["success"] and len(actions) == ACTIONS_PER_EPISODE:
         return None
@@ -108,6 +110,8 @@ def failure_reason(actions: list[dict], infos: list[dict]) -> str | None:
     return "f_eval = 0: the object is not in the container"
 
 
+#: The state of a collection process (its env, folder and seed), set once by :func:`init_worker`
+#: so that each task sent to the process is just an attempt index.
 _WORKER: dict[str, Any] = {}
 
 
