@@ -101,7 +101,7 @@ def _batch(ds, index: np.ndarray, language: torch.Tensor, episode_of: np.ndarray
 
 
 def _fingerprint(ds) -> dict[str, Any]:
-    return {"path_meta": ds.meta.get("settings"), "episodes": ds.episodes, "seed": ds.meta.get("seed")}
+    return {"settings": ds.meta.get("settings"), "episodes": ds.episodes}  # the settings hold the seed
 
 
 def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_every: int | None = None,
