@@ -26,13 +26,14 @@ import json
 import os
 import sys
 import time
-import uuid
 from collections.abc import Callable, MutableMapping
 from pathlib import Path
 from typing import Any, TypeVar
 
 import nbformat
 from nbformat import NotebookNode
+
+from labkit.atomic import write_text
 
 __all__ = [
     "NOTEBOOK_ENV",
@@ -168,21 +169,7 @@ def _notebooks_in(folder: Path, only: str | None = None) -> list[Path]:
 def _write_atomic(nb: NotebookNode, path: Path) -> None:
     """Write ``nb`` to ``path`` so that a reader never sees a half-written file."""
     text = nbformat.writes(nb)
-    if not text.endswith("\n"):
-        text += "\n"
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    # os.open with 0o666 lets the umask decide the mode, like a plain open() would
-    # (tempfile.mkstemp would leave the notebook readable by its owner only).
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as file:
-            file.write(text)
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    write_text(path, text if text.endswith("\n") else text + "\n")
 
 
 def write_student_notebooks(

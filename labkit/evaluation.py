@@ -73,8 +73,12 @@ class Rollout:
 
 
 def rollout(env: PutInEnv, act: Callable[[list[dict[str, np.ndarray]], str], dict[str, Any]], seed: int,
-            options: dict[str, Any] | None = None) -> Rollout:
-    """One episode of ``act(history, instruction) -> action`` until it ends (success, failure, budget)."""
+            options: dict[str, Any] | None = None, max_actions: int | None = None) -> Rollout:
+    """One episode of ``act(history, instruction) -> action`` until it ends.
+
+    It ends on success or failure, on the env's action budget, or after
+    ``max_actions`` actions when that is given (the oracle's script has four).
+    """
     obs, info = env.reset(seed=seed, options=options)
     observations, actions, infos = [obs], [], [info]
     done = False
@@ -84,7 +88,7 @@ def rollout(env: PutInEnv, act: Callable[[list[dict[str, np.ndarray]], str], dic
         observations.append(obs)
         actions.append(action)
         infos.append(info)
-        done = terminated or truncated
+        done = terminated or truncated or (max_actions is not None and len(actions) >= max_actions)
     return Rollout(infos[0]["instruction"], seed, observations, actions, bool(info["success"]), info["failure"], infos)
 
 

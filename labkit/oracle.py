@@ -116,18 +116,12 @@ def run_episode(env: gym.Env, seed: int, oracle: Oracle | None = None, options: 
     from ``seed``, so an episode is a function of its seed alone.
     ``observations`` has one more entry than ``actions``: the terminal one.
     """
+    from labkit.evaluation import rollout
+
     oracle = oracle or Oracle(env, seed=seed)
-    obs, info = env.reset(seed=seed, options=options)
-    observations, actions, infos = [obs], [], [info]
-    done = False
-    while not done:
-        action = oracle.act(obs, info)
-        obs, _, terminated, truncated, info = env.step(action)
-        observations.append(obs)
-        actions.append(action)
-        infos.append(info)
-        done = terminated or truncated or len(actions) >= ACTIONS_PER_EPISODE
-    return observations, actions, infos
+    episode = rollout(env, lambda history, instruction: oracle.act(history[-1]), seed, options,
+                      max_actions=ACTIONS_PER_EPISODE)
+    return episode.observations, episode.actions, episode.infos
 
 
 def success_rate(n_episodes: int, n_distractors: int = 1, seed: int = 0, **env_kwargs) -> float:

@@ -8,6 +8,7 @@ from gymnasium.utils.env_checker import check_env
 import labkit
 from labkit import catalog
 from labkit.env import DOWN_QUAT_XYZW, SETTLE_STEPS, WORKSPACE_M, ActionError, PutInEnv
+from labkit.oracle import waypoint
 
 
 @pytest.fixture
@@ -21,14 +22,9 @@ def move(env, pos, release=0):
     return env.step({"pos": np.asarray(pos, dtype=float), "rot": DOWN_QUAT_XYZW, "release": release})
 
 
-def pick_and_place(env, approach_m=0.1):
-    """The four scripted moves of a clean pick-and-place; returns the four step results."""
-    pick, place = env.instruction.pick, env.instruction.place
-    grasp = env.grasp_point(pick)
-    results = [move(env, grasp + [0, 0, approach_m]), move(env, grasp - [0, 0, 0.01])]
-    drop = env.drop_point(place, pick)
-    results += [move(env, drop + [0, 0, approach_m]), move(env, drop, release=1)]
-    return results
+def pick_and_place(env):
+    """The oracle's four moves without noise; returns the four step results."""
+    return [move(env, *waypoint(env, step)) for step in range(4)]
 
 
 def assert_same_obs(a, b):
