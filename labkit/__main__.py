@@ -21,12 +21,19 @@ def _image_size(text: str) -> tuple[int, int]:
 
 def _bench(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="python -m labkit bench", description="Print speed figures.")
-    parser.add_argument("what", choices=["env", "demos"],
-                        help="env: reset, step, render and episode times; demos: collection speed, 1 and 2 workers")
+    parser.add_argument("what", choices=["env", "demos", "train"],
+                        help="env: reset, step, render and episode times; demos: collection speed, 1 and 2 workers; "
+                             "train: samples/s of the paper and cpu recipes and their share of the matmul peak")
     parser.add_argument("--episodes", type=int, default=20, help="episodes (demos: kept per worker setting)")
     parser.add_argument("--image-size", type=_image_size, default=(128, 256), metavar="HxW")
     parser.add_argument("--distractors", type=int, default=1)
+    parser.add_argument("--config", default="ours", choices=["ours", "no_embedding", "no_stacking"])
     args = parser.parse_args(argv)
+    if args.what == "train":
+        from labkit.bench import bench_train, print_train_bench
+
+        print_train_bench(bench_train(args.config), args.config)
+        return 0
     if args.what == "demos":
         from labkit.bench import bench_demos
 

@@ -88,3 +88,83 @@ def bench_demos(n: int = 40, image_size: tuple[int, int] = (128, 256), n_distrac
     print("workers 1 runs in this process, so its memory includes torch; workers 2 are spawned processes")
     print("target: >= 1.7 demos/s with 2 workers, < 1024 MiB per worker")
     return results
+
+
+def matmul_gflops(size: int = 2048, dtype: str = "float32", repeats: int = 5) -> float:
+    """Median GFLOP/s of a size² matmul: the CPU's practical peak that training is compared with."""
+    import torch
+
+    dt = getattr(torch, dtype)
+    a, b = torch.randn(size, size).to(dt), torch.randn(size, size).to(dt)
+    a @ b  # warm up the kernels
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        a @ b
+        times.append(time.perf_counter() - start)
+    return 2 * size**3 / statistics.median(times) / 1e9
+
+
+def bench_train(config: str = "ours", recipes: tuple[str, ...] = ("paper", "cpu"), steps: int = 6) -> list[dict]:
+    """Training samples/s of ``config`` under each recipe, and the share of the matmul peak it reaches.
+
+    Random inputs of the recipe's shapes (4 frames of both views at 128×256
+    observations), the recipe's batch size and precision; the first two steps
+    are warm-up. FLOPs per step come from torch's own counter.
+    """
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from labkit.policy import Policy, bc_loss, get_config
+    from labkit.training import RECIPES, bf16_available
+
+    rows = []
+    peaks = {"float32": matmul_gflops(dtype="float32"), "bfloat16": matmul_gflops(dtype="bfloat16")}
+    for name in recipes:
+        recipe = RECIPES[name]
+        cfg = get_config(config, image_size=recipe.image_size)
+        policy = Policy(cfg)
+        optimizer = torch.optim.Adam(policy.parameters(), lr=recipe.lr)
+        b, n = recipe.batch_size, cfg.frames
+        h, w = cfg.observation_size
+        gen = torch.Generator().manual_seed(0)
+        batch = {f"rgb_{v}": torch.randint(0, 256, (b, n, h, w, 3), dtype=torch.uint8, generator=gen)
+                 for v in ("top", "front")}
+        batch.update({f"seg_{v}": torch.randint(0, 52, (b, n, h, w), dtype=torch.uint8, generator=gen)
+                      for v in ("top", "front")})
+        batch.update(ee_state=torch.zeros(b, 2), language=torch.zeros(b, cfg.language_dim), pos=torch.zeros(b, 3),
+                     rot=torch.zeros(b, 4), release=torch.zeros(b))
+        bf16 = recipe.precision == "bf16" or (recipe.precision == "auto" and bf16_available(torch.device("cpu")))
+
+        def step() -> None:
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                pred = policy(batch)
+            loss, _ = bc_loss({k: v.float() for k, v in pred.items()}, batch)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+
+        with FlopCounterMode(display=False) as counter:
+            step()
+        flops = counter.get_total_flops()
+        times = []
+        for _ in range(steps):
+            start = time.perf_counter()
+            step()
+            times.append(time.perf_counter() - start)
+        median = statistics.median(times[2:])
+        peak = peaks["bfloat16" if bf16 else "float32"]
+        rows.append({"recipe": name, "image_size": cfg.image_size, "frames": n, "batch": b,
+                     "precision": "bf16 autocast" if bf16 else "fp32", "samples_per_s": b / median,
+                     "gflops": flops / median / 1e9, "peak_gflops": peak, "share_of_peak": flops / median / 1e9 / peak})
+    return rows
+
+
+def print_train_bench(rows: list[dict], config: str) -> None:
+    """One line per recipe: samples/s and the achieved share of the matmul peak."""
+    print(f"training benchmark, config {config!r}, {__import__('torch').get_num_threads()} threads (medians)")
+    for r in rows:
+        h, w = r["image_size"]
+        print(f"{r['recipe']:>6}: {h}x{w}, {r['frames']} frames, batch {r['batch']}, {r['precision']}: "
+              f"{r['samples_per_s']:6.1f} samples/s, {r['gflops']:6.0f} GFLOP/s = "
+              f"{100 * r['share_of_peak']:4.1f} % of the {r['peak_gflops']:.0f} GFLOP/s matmul peak")

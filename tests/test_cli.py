@@ -40,3 +40,12 @@ def test_unknown_command_lists_the_valid_ones(capsys):
 def test_module_entry_point_exit_code():
     done = subprocess.run([sys.executable, "-m", "labkit", "fly"], capture_output=True, text=True)
     assert done.returncode == 2 and "unknown command 'fly'" in done.stdout
+
+
+def test_train_bench_reports_samples_and_share_of_peak(capsys):
+    from labkit.bench import bench_train, print_train_bench
+
+    rows = bench_train("no_stacking", recipes=("cpu",), steps=3)
+    assert rows[0]["samples_per_s"] > 0 and 0 < rows[0]["share_of_peak"] < 1.5
+    print_train_bench(rows, "no_stacking")
+    assert "samples/s" in capsys.readouterr().out
