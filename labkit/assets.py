@@ -251,7 +251,7 @@ def _ur5_urdf() -> str:
     grey, dark = (0.62, 0.64, 0.68, 1.0), (0.2, 0.2, 0.22, 1.0)
     housing_r = (0.06, 0.054, 0.045, 0.04, 0.04, 0.04)
     parts = [_link("base_link", [_cylinder(0.075, 0.06, (0, 0, 0.03))], dark, 4.0, 0.05)]
-    for i, (d, a, alpha) in enumerate(UR5_DH):
+    for i, (d, a, _alpha) in enumerate(UR5_DH):
         bone = np.array([a, 0.0, d])
         pieces = [_cylinder(housing_r[i], 0.11, (0, 0, 0))]
         if np.linalg.norm(bone) > 1e-9:

@@ -105,6 +105,19 @@ def matmul_gflops(size: int = 2048, dtype: str = "float32", repeats: int = 5) ->
     return 2 * size**3 / statistics.median(times) / 1e9
 
 
+def _train_step(policy, optimizer, batch, bf16: bool) -> None:
+    import torch
+
+    from labkit.policy import bc_loss
+
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        pred = policy(batch)
+    loss, _ = bc_loss({k: v.float() for k, v in pred.items()}, batch)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+
+
 def bench_train(config: str = "ours", recipes: tuple[str, ...] = ("paper", "cpu"), steps: int = 6) -> list[dict]:
     """Training samples/s of ``config`` under each recipe, and the share of the matmul peak it reaches.
 
@@ -115,7 +128,7 @@ def bench_train(config: str = "ours", recipes: tuple[str, ...] = ("paper", "cpu"
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
-    from labkit.policy import Policy, bc_loss, get_config
+    from labkit.policy import Policy, get_config
     from labkit.training import RECIPES, bf16_available
 
     rows = []
@@ -136,21 +149,13 @@ def bench_train(config: str = "ours", recipes: tuple[str, ...] = ("paper", "cpu"
                      rot=torch.zeros(b, 4), release=torch.zeros(b))
         bf16 = recipe.precision == "bf16" or (recipe.precision == "auto" and bf16_available(torch.device("cpu")))
 
-        def step() -> None:
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                pred = policy(batch)
-            loss, _ = bc_loss({k: v.float() for k, v in pred.items()}, batch)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-
         with FlopCounterMode(display=False) as counter:
-            step()
+            _train_step(policy, optimizer, batch, bf16)
         flops = counter.get_total_flops()
         times = []
         for _ in range(steps):
             start = time.perf_counter()
-            step()
+            _train_step(policy, optimizer, batch, bf16)
             times.append(time.perf_counter() - start)
         median = statistics.median(times[2:])
         peak = peaks["bfloat16" if bf16 else "float32"]

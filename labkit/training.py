@@ -48,6 +48,8 @@ class Recipe:
 RECIPES: dict[str, Recipe] = {
     "paper": Recipe("paper", epochs=450, image_size=(128, 256), eval_every=10),
     "cpu": Recipe("cpu", epochs=60, image_size=(64, 128), eval_every=10),
+    # notebooks 04-06: a minute on 2 cores (small demos at 64x128, the network sees 32x64)
+    "notebook": Recipe("notebook", epochs=20, image_size=(32, 64), eval_every=20),
 }
 
 
@@ -138,8 +140,7 @@ def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_e
         last = out_dir / "last.pt"
         if last.exists():
             start_epoch, history, best = _resume(last, settings, policy, optimizer, schedule)
-    policy.language  # load the frozen encoder once, before the clock starts
-    language = policy.language.encode(ds.instructions).to(dev)
+    language = policy.language.encode(ds.instructions).to(dev)  # frozen: every instruction encoded once
     episode_of = np.repeat(np.arange(ds.episodes), 4)
     exclude = {int(s) for s in ds.seeds}
     bar = progress(total=epochs, desc=f"train {config.name}", initial=start_epoch, unit="epoch")
