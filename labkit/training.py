@@ -49,7 +49,7 @@ RECIPES: dict[str, Recipe] = {
     "paper": Recipe("paper", epochs=450, image_size=(128, 256), eval_every=10),
     "cpu": Recipe("cpu", epochs=60, image_size=(64, 128), eval_every=10),
     # notebooks 04-06: a minute on 2 cores (small demos at 64x128, the network sees 32x64)
-    "notebook": Recipe("notebook", epochs=20, image_size=(32, 64), eval_every=20),
+    "notebook": Recipe("notebook", epochs=10, image_size=(32, 64), eval_every=10),
 }
 
 
