@@ -170,3 +170,60 @@ def instruction_coverage(instructions: Sequence[str]) -> Figure:
         fig.colorbar(image, ax=ax, shrink=0.8)
     fig.suptitle(f"instruction coverage over {len(instructions)} episodes")
     return _finish(fig)
+
+
+def show_embedding_channels(obs: Mapping[str, np.ndarray], embedded: np.ndarray, view: str = "top",
+                            max_channels: int = 8) -> Figure:
+    """One view's RGB and mask next to the first channels of its embedded mask M' (D×H×W).
+
+    ``embedded`` is what :class:`labkit.ObjectEmbedding` gives for that view's mask (one image,
+    no batch axis). Every pixel of an item has the same value in a channel: the channels paint
+    each item with its learned vector, aligned pixel for pixel with the RGB image.
+    """
+    channels = np.asarray(embedded)[:max_channels]
+    cols = 2 + len(channels)
+    fig, axes = plt.subplots(1, cols, figsize=(2.3 * cols, 1.9), constrained_layout=True)
+    axes[0].imshow(obs[f"rgb_{view}"])
+    axes[0].set_title(f"rgb_{view}", fontsize=9)
+    axes[1].imshow(colorize_mask(obs[f"seg_{view}"]), interpolation="nearest")
+    axes[1].set_title(f"seg_{view}", fontsize=9)
+    for d, (ax, channel) in enumerate(zip(axes[2:], channels)):
+        ax.imshow(channel, cmap="coolwarm", interpolation="nearest")
+        ax.set_title(f"M' channel {d}", fontsize=9)
+    for ax in axes:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    return _finish(fig)
+
+
+def learning_curves(histories: Mapping[str, Sequence[Mapping[str, float]]], key: str = "loss") -> Figure:
+    """Training loss per epoch of several runs (``{label: TrainResult.history}``), log scale."""
+    fig, ax = plt.subplots(figsize=(6.5, 3.4), constrained_layout=True)
+    for label, history in histories.items():
+        epochs = [h["epoch"] for h in history]
+        ax.plot(epochs, [h[key] for h in history], marker="o", markersize=3, label=label)
+    ax.set_yscale("log")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel(f"training {key} (eq. 1-3)" if key == "loss" else f"training {key}")
+    ax.legend(frameon=False)
+    ax.grid(alpha=0.3)
+    return _finish(fig)
+
+
+def similarity_matrix(texts: Sequence[str], vectors: np.ndarray, title: str | None = None) -> Figure:
+    """Cosine similarity between instruction vectors (one row per text), as an annotated heatmap."""
+    v = np.asarray(vectors, dtype=float)
+    unit = v / np.linalg.norm(v, axis=1, keepdims=True)
+    sim = unit @ unit.T
+    n = len(texts)
+    fig, ax = plt.subplots(figsize=(3.0 + 0.9 * n, 1.2 + 0.6 * n), constrained_layout=True)
+    image = ax.imshow(sim, cmap="viridis", vmin=min(0.0, float(sim.min())), vmax=1.0)
+    ax.set_xticks(range(n), [str(i) for i in range(n)])
+    ax.set_yticks(range(n), [f"{i}: {t}" for i, t in enumerate(texts)], fontsize=8)
+    for (r, c), value in np.ndenumerate(sim):
+        ax.text(c, r, f"{value:.2f}", ha="center", va="center", fontsize=7,
+                color="black" if value > 0.6 else "white")
+    fig.colorbar(image, ax=ax, shrink=0.8, label="cosine similarity")
+    if title:
+        ax.set_title(title)
+    return _finish(fig)
