@@ -91,6 +91,13 @@ class LanguageEncoder:
         return len(self._cache)
 
 
+def cosine_similarity(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(n, d) and (m, d) vectors → (n, m) cosines: how alike two instructions look to the encoder."""
+    a = a / a.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+    b = b / b.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+    return a @ b.T
+
+
 @functools.lru_cache(maxsize=4)
 def shared_encoder(model: str | None = None) -> LanguageEncoder:
     """One encoder per model per process: it is frozen, so every policy can share it (and its cache)."""
