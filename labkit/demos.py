@@ -482,7 +482,7 @@ class DemoDataset(Dataset):
         index = int(index) % len(self)
         episode, step = divmod(index, ACTIONS_PER_EPISODE)
         ids = self.frame_index[index]
-        now = episode * OBSERVATIONS_PER_EPISODE + step
+        now = ids[-1]  # the newest stacked frame is the observation the action was taken in
         item: dict[str, Any] = {name: torch.from_numpy(self.obs[name][ids]) for name in OBS_KEYS[:4]}
         item["ee_state"] = torch.from_numpy(self.obs["ee_state"][now].copy())
         item["pos"] = torch.from_numpy(self.actions["action_pos"][index].copy())

@@ -27,6 +27,7 @@ import torch
 
 from labkit.atomic import write_text
 from labkit.evaluation import VALIDATION_SEED, evaluate
+from labkit.oracle import ACTIONS_PER_EPISODE
 from labkit.policy import CheckpointError, Policy, PolicyConfig, bc_loss, get_config, load_policy, normalize_pos
 from labkit.progress import progress
 
@@ -91,8 +92,8 @@ def _dataset(data, frames: int):
 
 def _batch(ds, index: np.ndarray, language: torch.Tensor, episode_of: np.ndarray) -> dict[str, torch.Tensor]:
     """Gather transitions ``index`` straight from the dataset's uint8 arrays (no per-item Python)."""
-    frames = ds.frame_index[index]  # (B, n) observation ids
-    steps = (index // 4) * 5 + index % 4  # the observation each action was taken in
+    frames = ds.frame_index[index]  # (B, n) observation ids, the last one the action was taken in
+    steps = frames[:, -1]
     batch = {key: torch.from_numpy(ds.obs[key][frames]) for key in ("rgb_top", "rgb_front", "seg_top", "seg_front")}
     batch["ee_state"] = torch.from_numpy(ds.obs["ee_state"][steps])
     batch["language"] = language[episode_of[index]]
@@ -141,7 +142,7 @@ def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_e
         if last.exists():
             start_epoch, history, best = _resume(last, settings, policy, optimizer, schedule)
     language = policy.language.encode(ds.instructions).to(dev)  # frozen: every instruction encoded once
-    episode_of = np.repeat(np.arange(ds.episodes), 4)
+    episode_of = np.repeat(np.arange(ds.episodes), ACTIONS_PER_EPISODE)
     exclude = {int(s) for s in ds.seeds}
     bar = progress(total=epochs, desc=f"train {config.name}", initial=start_epoch, unit="epoch")
     for epoch in range(start_epoch + 1, epochs + 1):
