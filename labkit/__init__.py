@@ -35,4 +35,8 @@ def __getattr__(name: str):
         import importlib
 
         return getattr(importlib.import_module(_LAZY[name]), name)
+    if name == "checks":  # the notebooks' exercise checks: labkit.checks.check_release_rule(my_fn)
+        import importlib
+
+        return importlib.import_module("labkit.checks")
     raise AttributeError(f"module 'labkit' has no attribute {name!r}")

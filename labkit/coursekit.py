@@ -10,9 +10,10 @@ come from a run under the same conditions as the test: the same kernel, the note
 working directory and the same environment (:func:`notebook_env`, which ``conftest.py`` applies
 too). :func:`execute_notebook` records outputs that way.
 
-An unanswered exercise raises ``NotImplementedError`` with a hint. A notebook calls exercise
-functions through :func:`exercise`, so the rest of the notebook still runs on labkit's reference
-implementation.
+An unanswered exercise raises ``NotImplementedError`` with a hint: its check cell (a
+``labkit.checks`` call, tagged :data:`RAISES_TAG`) shows it, and the notebook goes on. A notebook
+calls exercise functions through :func:`exercise`, so the rest of it still runs on labkit's
+reference implementation.
 
 Command line: ``python -m labkit notebooks [--execute] [--only 01]``.
 """
@@ -39,6 +40,7 @@ __all__ = [
     "NOTEBOOK_ENV",
     "NOTEBOOK_ENV_UNSET",
     "DEFAULT_HINT",
+    "RAISES_TAG",
     "strip_solutions",
     "student_notebook",
     "write_student_notebooks",
@@ -55,6 +57,9 @@ END_SOLUTION = "### END SOLUTION"
 BEGIN_HIDDEN = "### BEGIN HIDDEN TESTS"
 END_HIDDEN = "### END HIDDEN TESTS"
 HINT_PREFIX = "### HINT:"
+#: The cell tag (nbclient, nbval and JupyterLab honour it) of a cell that may raise: an exercise's
+#: check cell, which raises NotImplementedError with the hint while the exercise is unanswered.
+RAISES_TAG = "raises-exception"
 DEFAULT_HINT = "Exercise not answered yet: write your code where it says YOUR CODE HERE"
 
 NOTEBOOK_PATTERN = "[0-9][0-9]_*.ipynb"
@@ -250,7 +255,8 @@ def sync_check(
     """List how ``notebooks/`` differs from what ``solutions/`` would generate; ``[]`` if in sync.
 
     Reports a missing student notebook, a student notebook without a solution, and cells whose
-    type, code source (compared with :func:`strip_solutions`) or markdown differ. Outputs and
+    type, code source (compared with :func:`strip_solutions`), markdown or tags differ (a check
+    cell's :data:`RAISES_TAG` is what lets an unanswered notebook run on). Outputs and other
     metadata are not compared.
     """
     solutions, notebooks = Path(solutions_dir), Path(notebooks_dir)
@@ -289,6 +295,9 @@ def _cell_differences(expected: NotebookNode, actual: NotebookNode, target: Path
         elif want.source != got.source:
             what = "code" if want.cell_type == "code" else want.cell_type
             problems.append(f"{target}: cell {index} {what} differs from the solutions notebook")
+        elif want.metadata.get("tags", []) != got.metadata.get("tags", []):
+            problems.append(f"{target}: cell {index} tags {got.metadata.get('tags', [])} differ from the "
+                            f"solutions notebook's {want.metadata.get('tags', [])}")
     return problems
 
 

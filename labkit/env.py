@@ -109,6 +109,19 @@ class ActionError(ValueError):
     """An action the simulator refuses; the message says what is valid."""
 
 
+def release_rule(release: int, held: Item | None, touched: Item | None) -> Item | None:
+    """What the suction cup holds after an action: the rule :meth:`PutInEnv.step` follows.
+
+    ``held`` is what it held before the action, ``touched`` the first other item the tip
+    touches during the move (None if none). With ``release=1`` the cup is off: it grips
+    nothing and drops what it held. With ``release=0`` it keeps what it holds, or grips
+    what it touches.
+    """
+    if release:
+        return None
+    return held if held is not None else touched
+
+
 #: How far (up or down) from the container's floor an object's base may rest and count as inside.
 INSIDE_Z_TOLERANCE_M = 0.025
 

@@ -182,6 +182,24 @@ def test_sync_check_detects_drift(tmp_path: Path) -> None:
                for p in sync_check(solutions, notebooks))
 
 
+def test_sync_check_compares_tags(tmp_path: Path) -> None:
+    """A check cell's raises-exception tag is what lets an unanswered student notebook run on."""
+    solutions, notebooks = make_course(tmp_path)
+    nb = nbformat.read(solutions / "01_areas.ipynb", as_version=4)
+    nb.cells[1].metadata["tags"] = [coursekit.RAISES_TAG]
+    nbformat.write(nb, solutions / "01_areas.ipynb")
+    write_student_notebooks(solutions, notebooks)
+    assert nbformat.read(notebooks / "01_areas.ipynb", as_version=4).cells[1].metadata["tags"] == [
+        coursekit.RAISES_TAG]
+    assert sync_check(solutions, notebooks) == []
+    student = nbformat.read(notebooks / "01_areas.ipynb", as_version=4)
+    del student.cells[1].metadata["tags"]
+    nbformat.write(student, notebooks / "01_areas.ipynb")
+    assert sync_check(solutions, notebooks) == [
+        f"{notebooks / '01_areas.ipynb'}: cell 1 tags [] differ from the solutions notebook's "
+        "['raises-exception']"]
+
+
 def test_notebooks_in_sync() -> None:
     """notebooks/ is what `python -m labkit notebooks` makes from solutions/."""
     solutions, notebooks = REPO / "solutions", REPO / "notebooks"

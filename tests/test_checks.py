@@ -1,0 +1,326 @@
+"""Tests of labkit.checks: every check passes a right answer and fails wrong ones with useful feedback.
+
+A wrong answer's feedback must name the input it failed on and what was expected in kind; where the
+expected value would give the answer away, it must not appear in the message.
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+import torch
+
+from labkit import checks, demos, embedding, episodes, oracle, policy, stacking
+from labkit import env as lkenv
+from labkit.checks import CheckFailed
+from labkit.kinematics import quat_to_matrix
+
+
+def passes(check, fn, capsys: pytest.CaptureFixture[str]) -> str:
+    assert check(fn) is None
+    out = capsys.readouterr().out
+    assert out.startswith("✓ ") and "cases pass" in out, out
+    return out
+
+
+def fails(check, fn, *fragments: str) -> str:
+    with pytest.raises(CheckFailed) as caught:
+        check(fn)
+    message = str(caught.value)
+    for fragment in fragments:
+        assert re.search(fragment, message), f"{fragment!r} not in: {message}"
+    return message
+
+
+def test_unanswered_exercise_shows_its_hint() -> None:
+    def unanswered(*args):
+        raise NotImplementedError("compare |x| and |y| with the half extents")
+
+    for check in (checks.check_rests_inside, checks.check_release_rule, checks.check_stack_frames):
+        with pytest.raises(NotImplementedError, match="half extents"):
+            check(unanswered)
+
+
+def test_a_crash_becomes_feedback() -> None:
+    fails(checks.check_stack_frames, lambda history, n: history[n], "raised IndexError", "history of 1")
+
+
+# --------------------------------------------------------------------------- 01
+
+
+def test_release_rule(capsys: pytest.CaptureFixture[str]) -> None:
+    passes(checks.check_release_rule, lkenv.release_rule, capsys)
+    fails(checks.check_release_rule, lambda release, held, touched: None if release else touched or held,
+          "never swaps", "holding the star")  # swaps what it holds for what it bumps into
+    fails(checks.check_release_rule, lambda release, held, touched: held or touched,
+          "release=1", "drops what it holds")  # never lets go
+    fails(checks.check_release_rule, lambda release, held, touched: None if release and held else held or touched,
+          "cannot grip")  # grips although the cup is off
+    fails(checks.check_release_rule, lambda release, held, touched: "star", "return an item")
+
+
+def test_release_rule_is_what_the_simulator_does() -> None:
+    env = lkenv.PutInEnv(image_size=checks.CHECK_IMAGE_SIZE)
+    try:
+        obs, info = env.reset(seed=0)
+        expert = oracle.Oracle(env, seed=0)
+        touched = [None, env.instruction.pick, None, None]  # the oracle's press (action 2) is its only touch
+        for item in touched:
+            held = env.holding
+            action = expert.act(obs, info)
+            obs, _, _, _, info = env.step(action)
+            assert lkenv.release_rule(action["release"], held, item) == env.holding
+        assert info["success"]
+    finally:
+        env.close()
+
+
+def test_to_container_frame(capsys: pytest.CaptureFixture[str]) -> None:
+    passes(checks.check_to_container_frame, lkenv.to_container_frame, capsys)
+
+    def unturned(obj, pos, quat):
+        return np.asarray(obj) - pos
+
+    def turned_forward(obj, pos, quat):
+        return quat_to_matrix(quat) @ (np.asarray(obj) - pos)
+
+    def backwards(obj, pos, quat):
+        return quat_to_matrix(quat).T @ (np.asarray(pos) - obj)
+
+    fails(checks.check_to_container_frame, unturned, "turned 90 degrees", "not yet turned")
+    message = fails(checks.check_to_container_frame, turned_forward, "inverse", "transpose")
+    fails(checks.check_to_container_frame, backwards, "subtract the container's position")
+    fails(checks.check_to_container_frame, lambda obj, pos, quat: np.zeros(2), "shape")
+    # The feedback shows the answer's numbers, not the expected ones.
+    obj = np.array([0.5, -0.2, 0.0]) + [0.03, 0.0, 0.01]
+    want = lkenv.to_container_frame(obj, [0.5, -0.2, 0.0], checks._yaw_quat_xyzw(np.pi / 2))
+    assert checks._fmt(want) not in message
+
+
+def test_container_quaternions_match_pybullet() -> None:
+    import pybullet as p
+
+    assert np.allclose(checks._tilt_quat_xyzw(0.3, -0.2, 1.1), p.getQuaternionFromEuler([0.3, -0.2, 1.1]))
+    assert np.allclose(checks._yaw_quat_xyzw(0.7), p.getQuaternionFromEuler([0.0, 0.0, 0.7]))
+
+
+def test_rests_inside(capsys: pytest.CaptureFixture[str]) -> None:
+    passes(checks.check_rests_inside, lkenv.rests_inside, capsys)
+
+    def no_abs(local, half, floor, z_tolerance_m=lkenv.INSIDE_Z_TOLERANCE_M):
+        x, y, z = local
+        return bool(x <= half[0] and y <= half[1] and abs(z - floor) <= z_tolerance_m)
+
+    def no_floor(local, half, floor, z_tolerance_m=lkenv.INSIDE_Z_TOLERANCE_M):
+        return bool(abs(local[0]) <= half[0] and abs(local[1]) <= half[1])
+
+    def fixed_tolerance(local, half, floor, z_tolerance_m=lkenv.INSIDE_Z_TOLERANCE_M):
+        return lkenv.rests_inside(local, half, floor)
+
+    fails(checks.check_rests_inside, no_abs, "returned True", "along -x", r"\|x\| <= h_x")
+    fails(checks.check_rests_inside, no_floor, "hovering", "z_tolerance_m of the floor")
+    fails(checks.check_rests_inside, fixed_tolerance, "tighter", "use the z_tolerance_m you are given")
+    fails(checks.check_rests_inside, lambda *args, **kwargs: 1, "return True or False")
+
+
+# --------------------------------------------------------------------------- 02
+
+
+def test_waypoint(capsys: pytest.CaptureFixture[str]) -> None:
+    passes(checks.check_waypoint, oracle.waypoint, capsys)
+
+    up = np.array([0.0, 0.0, oracle.APPROACH_HEIGHT_M])
+
+    def no_press(env, step):
+        target, release = oracle.waypoint(env, step)
+        return (env.grasp_point(env.instruction.pick), 0) if step == 1 else (target, release)
+
+    def swapped_drop(env, step):
+        pick, place = env.instruction.pick, env.instruction.place
+        if step >= 2:
+            return env.drop_point(pick, place) + (up if step == 2 else 0), int(step == 3)
+        return oracle.waypoint(env, step)
+
+    def always_released(env, step):
+        return oracle.waypoint(env, step)[0], 1
+
+    def hard_coded(env, step):  # the numbers of the first scene, whatever the scene
+        first = checks.PlanningScene(checks.STAR, checks.PAN, (0.52, 0.17, 0.0), (0.54, -0.18, 0.0))
+        return oracle.waypoint(first, step)
+
+    fails(checks.check_waypoint, no_press, "action 2", "grasp point itself", "PRESS_DEPTH_M below")
+    fails(checks.check_waypoint, swapped_drop, "action 3", "arguments swapped", "container first")
+    fails(checks.check_waypoint, always_released, "action 1", "release flag", "must stay on")
+    fails(checks.check_waypoint, hard_coded, "red block")
+    fails(checks.check_waypoint, lambda env, step: oracle.waypoint(env, step)[0], r"return \(target, release\)")
+
+
+def test_planning_scene_follows_the_env() -> None:
+    """The made-up scene of check_waypoint answers like the simulator: lifted grasp, drop above the floor."""
+    scene = checks.PlanningScene(checks.STAR, checks.PAN, (0.5, 0.1, 0.0), (0.5, -0.1, 0.0))
+    assert scene.grasp_point(checks.STAR)[2] > 0.0
+    assert scene.drop_point(checks.PAN, checks.STAR)[2] > scene.drop_point(checks.PAN, checks.PAN)[2] - 1.0
+    with pytest.raises(KeyError, match="not in this scene"):
+        scene.grasp_point(("red", "block"))
+
+
+def test_yaw_quat(capsys: pytest.CaptureFixture[str]) -> None:
+    passes(checks.check_yaw_quat, oracle.yaw_quat, capsys)
+    passes(checks.check_yaw_quat, lambda yaw: -oracle.yaw_quat(yaw), capsys)  # -q is the same turn
+    fails(checks.check_yaw_quat, lambda yaw: oracle.yaw_quat(-yaw), "yaw_quat\\(0.400\\)", "other way")
+    fails(checks.check_yaw_quat, lambda yaw: oracle.yaw_quat(2 * yaw), "half angles")
+    fails(checks.check_yaw_quat, lambda yaw: np.roll(oracle.yaw_quat(yaw), 1), r"\(x, y, z, w\)")
+    fails(checks.check_yaw_quat, lambda yaw: np.array([0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)]),
+          "straight down")
+    fails(checks.check_yaw_quat, lambda yaw: 2 * oracle.yaw_quat(yaw), "norm 2.0000")
+
+
+# --------------------------------------------------------------------------- 03
+
+
+def test_failure_filter(capsys: pytest.CaptureFixture[str]) -> None:
+    passes(checks.check_failure_filter, episodes.failure_reason, capsys)
+
+    def any_success(actions, infos):
+        return None if any(info["success"] for info in infos) else "no success"
+
+    def last_success_only(actions, infos):
+        return None if infos[-1]["success"] else "f_eval = 0"
+
+    fails(checks.check_failure_filter, any_success, "kept an episode that passed f_eval in the middle",
+          "last observation")
+    fails(checks.check_failure_filter, last_success_only, "kept an episode that ended in success after three",
+          "four actions")
+    fails(checks.check_failure_filter, lambda actions, infos: not infos[-1]["success"], "return None to keep")
+
+
+def test_algorithm_1(capsys: pytest.CaptureFixture[str]) -> None:
+    passes(checks.check_algorithm_1, demos.algorithm_1, capsys)
+
+    def keeps_failures(env, n, seed=0):
+        kept = []
+        for attempt in range(n):
+            observations, actions, _ = oracle.run_episode(env, seed=demos.episode_seed(seed, attempt))
+            kept.append((attempt, observations, actions))
+        return kept, []
+
+    def plain_seeds(env, n, seed=0):
+        kept, failed, attempt = [], [], 0
+        while len(kept) < n:
+            observations, actions, infos = oracle.run_episode(env, seed=seed + attempt)
+            if episodes.failure_reason(actions, infos) is None:
+                kept.append((attempt, observations, actions))
+            else:
+                failed.append(attempt)
+            attempt += 1
+        return kept, failed
+
+    fails(checks.check_algorithm_1, keeps_failures, r"kept attempt\(s\) \[2\]", "f_eval rejects")
+    fails(checks.check_algorithm_1, plain_seeds, "episode_seed")
+    fails(checks.check_algorithm_1, lambda env, n, seed=0: None, r"return \(kept, failed\)")
+
+
+# --------------------------------------------------------------------------- 04
+
+
+def test_aligned_input(capsys: pytest.CaptureFixture[str]) -> None:
+    torch.manual_seed(7)
+    before = torch.rand(1)
+    torch.manual_seed(7)
+    passes(checks.check_aligned_input, embedding.aligned_input, capsys)
+    assert torch.equal(torch.rand(1), before)  # the check leaves the student's random stream alone
+
+    def unscaled(rgb, masks, table):
+        image = rgb.movedim(-1, -3).float()
+        return image if table is None else torch.cat([image, table(masks)], dim=-3)
+
+    def embedding_first(rgb, masks, table):
+        image = rgb.movedim(-1, -3).float() / 255
+        return image if table is None else torch.cat([table(masks), image], dim=-3)
+
+    def batch_only(rgb, masks, table):  # dim=1 works for (B, H, W, 3) only
+        image = rgb.permute(0, 3, 1, 2).float() / 255 if rgb.dim() == 4 else rgb.movedim(-1, 1).float() / 255
+        return image if table is None else torch.cat([image, table(masks)], dim=1)
+
+    def reshaped(rgb, masks, table):  # a reshape is not a transpose: the pixels get mixed up
+        image = rgb.reshape(*rgb.shape[:-3], 3, *rgb.shape[-3:-1]).float() / 255
+        return image if table is None else torch.cat([image, table(masks)], dim=-3)
+
+    fails(checks.check_aligned_input, unscaled, "up to 2\\d\\d", "scale")
+    fails(checks.check_aligned_input, embedding_first, "RGB channels first")
+    fails(checks.check_aligned_input, batch_only, "raised RuntimeError", "stacks of 4 frames")
+    fails(checks.check_aligned_input, reshaped, "mixing pixels up")
+    fails(checks.check_aligned_input, lambda rgb, masks, table: rgb.movedim(-1, -3), "dtype torch.uint8")
+
+
+def test_normalize_pos(capsys: pytest.CaptureFixture[str]) -> None:
+    passes(checks.check_normalize_pos, policy.normalize_pos, capsys)
+    low = torch.tensor(lkenv.WORKSPACE_M[:, 0], dtype=torch.float32)
+    span = torch.tensor(lkenv.WORKSPACE_M[:, 1] - lkenv.WORKSPACE_M[:, 0], dtype=torch.float32)
+    fails(checks.check_normalize_pos, lambda pos: (pos - low) / span, "low corner", r"onto \[0, 1\]")
+    fails(checks.check_normalize_pos, lambda pos: pos / span, "low corner", "must map to -1")
+    fails(checks.check_normalize_pos, lambda pos: (2 * (pos - low) / span - 1).tolist(), "return a tensor")
+
+
+def test_bc_loss(capsys: pytest.CaptureFixture[str]) -> None:
+    passes(checks.check_bc_loss, policy.bc_loss, capsys)
+
+    def summed_pos(pred, target, weights=(1.0, 1.0, 1.0)):
+        total, terms = policy.bc_loss(pred, target, weights)
+        terms = dict(terms, pos=((target["pos"] - pred["pos"]) ** 2).sum(-1).mean())
+        return total, terms
+
+    def broadcast_release(pred, target, weights=(1.0, 1.0, 1.0)):
+        terms = {"pos": ((target["pos"] - pred["pos"]) ** 2).mean(), "rot": ((target["rot"] - pred["rot"]) ** 2).mean(),
+                 "release": ((target["release"] - pred["release"]) ** 2).mean()}
+        return sum(w * t for w, t in zip(weights, terms.values())), terms
+
+    def unweighted(pred, target, weights=(1.0, 1.0, 1.0)):
+        _, terms = policy.bc_loss(pred, target, weights)
+        return sum(terms.values()), terms
+
+    def detached(pred, target, weights=(1.0, 1.0, 1.0)):
+        total, terms = policy.bc_loss(pred, target, weights)
+        return total.detach().item(), terms
+
+    fails(checks.check_bc_loss, summed_pos, "pos term", "sums the 3 squared differences", r"\(1\)")
+    fails(checks.check_bc_loss, broadcast_release, "release term", r"shape \(5, 1\)", "broadcasts")
+    fails(checks.check_bc_loss, unweighted, "weights \\(2, 0.5, 3\\)", "weighted sum")
+    fails(checks.check_bc_loss, detached, "no gradient")
+    fails(checks.check_bc_loss, lambda pred, target, weights: policy.bc_loss(pred, target, weights)[0],
+          r"return \(total, terms\)")
+
+
+# --------------------------------------------------------------------------- 05
+
+
+def test_stack_frames(capsys: pytest.CaptureFixture[str]) -> None:
+    passes(checks.check_stack_frames, stacking.stack_frames, capsys)
+
+    def newest_first(history, n):
+        return stacking.stack_frames(history, n)[::-1]
+
+    def no_padding(history, n):
+        return list(history[-n:])
+
+    def padded_with_none(history, n):
+        return [None] * (n - len(history)) + list(history[-n:])
+
+    def padded_with_last(history, n):
+        return [history[-1]] * (n - len(history)) + list(history[-n:])
+
+    fails(checks.check_stack_frames, newest_first, "oldest first")
+    fails(checks.check_stack_frames, no_padding, "returned 1 entries", "n=4")
+    fails(checks.check_stack_frames, padded_with_none, "not an entry of history")
+    fails(checks.check_stack_frames, padded_with_last, "copies of the first")
+
+
+def test_early_fusion(capsys: pytest.CaptureFixture[str]) -> None:
+    passes(checks.check_early_fusion, stacking.early_fusion, capsys)
+    fails(checks.check_early_fusion, lambda f: f.transpose(1, 2).reshape(f.shape[0], -1, *f.shape[3:]),
+          "interleaves", "frame 0's first")
+    fails(checks.check_early_fusion, lambda f: f.reshape(-1, *f.shape[2:]), r"\(B, n·C, H, W\)")
+    fails(checks.check_early_fusion, lambda f: f.permute(0, 1, 2, 4, 3).reshape(f.shape[0], -1, *f.shape[3:]),
+          "pixels are mixed up")
