@@ -4,6 +4,9 @@ Each function returns the matplotlib ``Figure`` it draws (and draws nothing
 else), so notebooks stay free of plotting code and a figure can be saved for a
 report with ``fig.savefig(...)``. The figure is closed in pyplot before it is
 returned: a notebook shows it once, as the cell's value, whatever the backend.
+
+The rollout replay (``labkit.widgets``) and its GIF/MP4 need pixels, not figures: the frame
+functions at the end (:func:`replay_frame`) return uint8 RGB arrays instead.
 """
 
 from __future__ import annotations
@@ -227,3 +230,93 @@ def similarity_matrix(texts: Sequence[str], vectors: np.ndarray, title: str | No
     if title:
         ax.set_title(title)
     return _finish(fig)
+
+
+# --------------------------------------------------------------------------- rollouts: frames and strips
+
+#: Width of the white gap between the two views of a replay frame, in source pixels.
+VIEW_GAP_PX = 4
+#: How strongly the mask colors cover an item in the mask overlay (0 none, 1 opaque).
+MASK_OVERLAY_ALPHA = 0.6
+#: How bright the background stays under the mask overlay (1 unchanged), so the items stand out.
+MASK_BACKGROUND_DIM = 0.45
+#: Height of the caption band of a replay frame, and the size of its letters, at scale 1, pixels.
+CAPTION_BAND_PX = 16
+CAPTION_FONT_PX = 11
+
+
+def mask_edges(mask: np.ndarray) -> np.ndarray:
+    """True on every pixel whose semantic id differs from a neighbour's (H×W bool): the outlines."""
+    m = np.asarray(mask)
+    edges = np.zeros(m.shape, bool)
+    edges[:-1] |= m[:-1] != m[1:]
+    edges[1:] |= m[1:] != m[:-1]
+    edges[:, :-1] |= m[:, :-1] != m[:, 1:]
+    edges[:, 1:] |= m[:, 1:] != m[:, :-1]
+    return edges
+
+
+def overlay_mask(rgb: np.ndarray, mask: np.ndarray, alpha: float = MASK_OVERLAY_ALPHA) -> np.ndarray:
+    """An RGB view with its semantic mask over it (uint8 H×W×3): what the masks say is where.
+
+    Items and robot are painted in their mask colors (``alpha`` of the way), the background is
+    dimmed, and every segment is outlined in white.
+    """
+    if not 0.0 <= alpha <= 1.0:
+        raise ValueError(f"alpha is a blend fraction from 0 to 1, got {alpha!r}")
+    rgb = np.asarray(rgb, dtype=float)
+    mask = np.asarray(mask)
+    paint = colorize_mask(mask) * 255.0
+    item = (mask != catalog.BACKGROUND_ID)[..., None]
+    blended = np.where(item, (1 - alpha) * rgb + alpha * paint, MASK_BACKGROUND_DIM * rgb)
+    blended[mask_edges(mask)] = 255.0
+    return np.clip(np.rint(blended), 0, 255).astype(np.uint8)
+
+
+def replay_frame(obs: Mapping[str, np.ndarray], mask_overlay: bool = False, scale: int = 1,
+                 caption: str | None = None) -> np.ndarray:
+    """One step of a rollout as pixels: top and front views side by side (uint8 RGB).
+
+    ``mask_overlay`` paints each item in its mask color (:func:`overlay_mask`); ``scale`` enlarges
+    every pixel to a ``scale``×``scale`` block (small renders stay crisp); ``caption`` is written in
+    a white band above the views. The replay widget and :func:`labkit.widgets.save_animation` show
+    these frames.
+    """
+    if isinstance(scale, bool) or not isinstance(scale, (int, np.integer)) or scale < 1:
+        raise ValueError(f"scale is a whole enlargement factor of at least 1, got {scale!r}")
+    views = []
+    for view in ("top", "front"):
+        rgb = np.asarray(obs[f"rgb_{view}"], dtype=np.uint8)
+        views.append(overlay_mask(rgb, obs[f"seg_{view}"]) if mask_overlay else rgb)
+    height = views[0].shape[0]
+    gap = np.full((height, VIEW_GAP_PX, 3), 255, np.uint8)
+    image = np.concatenate([views[0], gap, views[1]], axis=1)
+    image = image.repeat(scale, axis=0).repeat(scale, axis=1)
+    if caption is None:
+        return image
+    from PIL import Image, ImageDraw, ImageFont
+
+    band = Image.new("RGB", (image.shape[1], CAPTION_BAND_PX * scale), "white")
+    font = ImageFont.load_default(size=CAPTION_FONT_PX * scale)
+    ImageDraw.Draw(band).text((2 * scale, 2 * scale), caption, fill="black", font=font)
+    return np.concatenate([np.asarray(band), image], axis=0)
+
+
+def rollout_outcome(rollout) -> str:
+    """How a :class:`labkit.evaluation.Rollout` ended, in words: ``success`` or ``failure: why``."""
+    if rollout.success:
+        return "success"
+    why = rollout.failure or f"not in the container after {len(rollout.actions)} action(s)"
+    return f"failure: {why}"
+
+
+def rollout_film_strip(rollout, view: str = "both") -> Figure:
+    """A whole rollout as a film strip (:func:`film_strip`), titled with its instruction and outcome.
+
+    The static picture of a replay: what a notebook shows where widgets cannot run.
+    """
+    if not rollout.observations:
+        raise ValueError("this rollout has no observations (frames) to show")
+    captions = ["start"] + [f"after action {t}" for t in range(1, len(rollout.observations))]
+    title = f"{rollout.instruction!r} (seed {rollout.seed}): {rollout_outcome(rollout)}"
+    return film_strip(rollout.observations, view=view, captions=captions, title=title)
