@@ -39,6 +39,8 @@ class Rollout:
     def save(self, path: str | Path) -> Path:
         """Write the rollout as one compressed ``.npz`` (atomic)."""
         path = Path(path)
+        if not self.observations:
+            raise ValueError("this rollout has no observations (frames) to save; it needs at least the first one")
         arrays: dict[str, np.ndarray] = {}
         for key in self.observations[0]:
             arrays[f"obs_{key}"] = np.stack([o[key] for o in self.observations])
