@@ -8,6 +8,7 @@ from labkit.env import ActionError, PutInEnv
 from labkit.oracle import Oracle
 
 __all__ = ["ActionError", "Instruction", "InstructionError", "PutInEnv", "parse_instruction",
+           "InstructionPanel", "RolloutReplay",
            "Oracle", "collect_demos", "DemoDataset", "ObjectEmbedding", "stack_frames", "LanguageEncoder",
            "Policy", "load_policy", "train", "evaluate"]
 __version__ = "0.1.0"
@@ -25,6 +26,7 @@ _register()
 #: Names imported on first use: labkit.demos needs torch, which `import labkit` (and every
 #: collection worker process) should not pay for (about 450 MiB and a second per process).
 _LAZY = {"collect_demos": "labkit.demos", "DemoDataset": "labkit.demos",
+         "InstructionPanel": "labkit.widgets", "RolloutReplay": "labkit.widgets",  # ipywidgets, only when used
          "ObjectEmbedding": "labkit.embedding", "stack_frames": "labkit.stacking",
          "LanguageEncoder": "labkit.language", "Policy": "labkit.policy", "load_policy": "labkit.policy",
          "train": "labkit.training", "evaluate": "labkit.evaluation"}
