@@ -195,9 +195,9 @@ def test_sync_check_compares_tags(tmp_path: Path) -> None:
     student = nbformat.read(notebooks / "01_areas.ipynb", as_version=4)
     del student.cells[1].metadata["tags"]
     nbformat.write(student, notebooks / "01_areas.ipynb")
-    assert sync_check(solutions, notebooks) == [
-        f"{notebooks / '01_areas.ipynb'}: cell 1 tags [] differ from the solutions notebook's "
-        "['raises-exception']"]
+    expected = (f"{notebooks / '01_areas.ipynb'}: cell 1 tags [] differ from the solutions notebook's "
+                "['raises-exception']")
+    assert sync_check(solutions, notebooks) == [expected]
 
 
 def test_notebooks_in_sync() -> None:
@@ -327,3 +327,72 @@ def test_execute_notebook_then_nbval(tmp_path: Path, monkeypatch: pytest.MonkeyP
     shutil.copy(REPO / "conftest.py", tmp_path / "conftest.py")
     with_conftest = nbval()
     assert with_conftest.returncode == 0, with_conftest.stdout + with_conftest.stderr
+
+
+# --------------------------------------------------------------------------- the course's notebooks
+
+#: Notebooks whose exercises and homework are still to be written (xfail, strict: remove the entry
+#: once the notebook follows the course kit's structure).
+PENDING = {"06_language_conditioning.ipynb": "notebook 06: more exercises and a homework to come"}
+COURSE = sorted((REPO / "solutions").glob("[0-9][0-9]_*.ipynb"))
+
+
+def _structure(nb: nbformat.NotebookNode) -> tuple[list[str], list[str], bool]:
+    """(exercise checks called, problems, has homework) of an instructor notebook."""
+    problems, called, homework = [], [], False
+    pending_exercise = None
+    for index, cell in enumerate(nb.cells):
+        if cell.cell_type == "markdown" and cell.source.startswith("## Homework"):
+            homework = True
+        if cell.cell_type != "code":
+            continue
+        tags = cell.metadata.get("tags", [])
+        if "### BEGIN SOLUTION" in cell.source:
+            if homework:
+                if coursekit.RAISES_TAG not in tags and not any(
+                        coursekit.RAISES_TAG in c.metadata.get("tags", []) for c in nb.cells[index + 1:]):
+                    problems.append(f"homework cell {index}: no cell after it may raise")
+                continue
+            if pending_exercise is not None:
+                problems.append(f"exercise cell {pending_exercise} has no check cell after it")
+            pending_exercise = index
+        match = re.search(r"checks\.(check_\w+)\(", cell.source)
+        if match:
+            called.append(match.group(1))
+            if coursekit.RAISES_TAG not in tags:
+                problems.append(f"check cell {index} is not tagged {coursekit.RAISES_TAG!r}")
+            pending_exercise = None
+    if pending_exercise is not None:
+        problems.append(f"exercise cell {pending_exercise} has no check cell after it")
+    return called, problems, homework
+
+
+@pytest.mark.parametrize("path", [
+    pytest.param(p, id=p.name, marks=[pytest.mark.xfail(strict=True, reason=PENDING[p.name])] if p.name in PENDING else [])
+    for p in COURSE])
+def test_notebook_has_checked_exercises_and_homework(path: Path) -> None:
+    """2-4 exercises, each followed by its labkit.checks cell (tagged to raise), then a homework."""
+    called, problems, homework = _structure(nbformat.read(path, as_version=4))
+    assert problems == []
+    assert 2 <= len(called) <= 4, called
+    assert homework, "a '## Homework' section at the end"
+
+
+def test_every_check_is_used() -> None:
+    from labkit import checks
+
+    used = {name for path in COURSE for name in _structure(nbformat.read(path, as_version=4))[0]}
+    assert {name for name in checks.__all__ if name.startswith("check_")} <= used
+
+
+@pytest.mark.parametrize("path", COURSE, ids=lambda p: p.name)
+def test_stored_outputs_raise_only_where_expected(path: Path) -> None:
+    """Solutions pass every check; an unanswered student copy raises only the exercises' hints."""
+    for folder, allowed in ((REPO / "solutions", set()), (REPO / "notebooks", {"NotImplementedError"})):
+        nb = nbformat.read(folder / path.name, as_version=4)
+        for index, cell in enumerate(nb.cells):
+            for output in cell.get("outputs", []):
+                if output.output_type == "error":
+                    where = f"{folder.name}/{path.name} cell {index}"
+                    assert output.ename in allowed, f"{where}: {output.ename}: {output.evalue}"
+                    assert coursekit.RAISES_TAG in cell.metadata.get("tags", []), where
