@@ -169,9 +169,37 @@ def _evaluate(argv: list[str]) -> int:
     return 0
 
 
+def _experiment(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="python -m labkit experiment",
+                                     description="Reproduce the paper's Table 2: collect (or reuse) 1000 demos, train "
+                                                 "and test every row, write data/results/table2.json.")
+    parser.add_argument("what", choices=["table2"])
+    parser.add_argument("--recipe", default="cpu", choices=["cpu", "paper"])
+    parser.add_argument("--epochs", type=int, help="default: the recipe's")
+    parser.add_argument("--eval-every", type=int, help="epochs between validation rollouts (default: the recipe's)")
+    parser.add_argument("--rows", default="ours,no_embedding,no_stacking", help="comma-separated (default: %(default)s)")
+    parser.add_argument("--demos", default="data/demos")
+    parser.add_argument("--results", default="data/results")
+    parser.add_argument("--runs", default="runs/table2", help="training run folders (default: %(default)s)")
+    parser.add_argument("--workers", type=int, default=2, help="collection processes (default: %(default)s)")
+    parser.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
+    args = parser.parse_args(argv)
+    from labkit.experiment import format_table, run_table2
+
+    try:
+        table = run_table2(demos=args.demos, results=args.results, runs=args.runs, recipe=args.recipe,
+                           epochs=args.epochs, eval_every=args.eval_every, workers=args.workers,
+                           rows=tuple(r.strip() for r in args.rows.split(",") if r.strip()), device=args.device)
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    print(format_table(table))
+    return 0
+
+
 COMMANDS = {
     "rollout": _rollout, "collect": _collect, "train": _train, "evaluate": _evaluate,
-    "bench": _bench, "notebooks": _notebooks,
+    "bench": _bench, "notebooks": _notebooks, "experiment": _experiment,
 }
 
 

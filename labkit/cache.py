@@ -93,7 +93,7 @@ def cached_train(config, demos, recipe="notebook", epochs: int | None = None, se
     :class:`labkit.DemoDataset`. The hash covers the config, the recipe, the epochs, the seed, the
     evaluation settings and the demonstrations' own settings. Returns the ``TrainResult``.
     """
-    from labkit.policy import PolicyConfig
+    from labkit.policy import PolicyConfig, get_config
     from labkit.progress import note
     from labkit.training import RECIPES, train
 
@@ -101,7 +101,8 @@ def cached_train(config, demos, recipe="notebook", epochs: int | None = None, se
     epochs = recipe.epochs if epochs is None else int(epochs)
     eval_every = recipe.eval_every if eval_every is None else int(eval_every)
     settings = {
-        "config": dataclasses.asdict(config) if isinstance(config, PolicyConfig) else str(config),
+        # the config's fields, not its name: a changed network is a new cache entry
+        "config": dataclasses.asdict(config if isinstance(config, PolicyConfig) else get_config(config)),
         "recipe": dataclasses.asdict(recipe), "epochs": epochs, "seed": int(seed), "eval_every": eval_every,
         "eval_episodes": int(eval_episodes), "n_distractors": int(n_distractors),
         "demos": {"settings": demos.meta.get("settings"), "episodes": int(demos.episodes)},

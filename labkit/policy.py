@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from torch import nn
 from torchvision.models import resnet18
 
-from labkit.catalog import NUM_SEMANTIC_IDS
+from labkit.catalog import NUM_SEMANTIC_IDS, ROBOT_ID
 from labkit.embedding import DEFAULT_EMBEDDING_DIM, ObjectEmbedding, aligned_input
 from labkit.env import WORKSPACE_M
 from labkit.stacking import DEFAULT_FRAMES, early_fusion
@@ -45,6 +45,7 @@ class PolicyConfig:
     language_model: str | None = None  # None: the packaged all-MiniLM-L6-v2
     language_dim: int = 384
     hidden: int = 256
+    keypoints: int = 0  # language queries over the aligned embedding (0: the paper's network, no keypoints)
     loss_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)  # pos, rot, release
 
     @property
@@ -53,11 +54,17 @@ class PolicyConfig:
         return self.frames * (3 + self.embedding_dim)
 
 
+#: The first semantic id of a catalog item (0 is the background, 1 the robot).
+FIRST_ITEM_ID = ROBOT_ID + 1
+#: Language keypoints per view in labkit's configurations (see :class:`LanguageKeypoints`).
+DEFAULT_KEYPOINTS = 4
+
 #: The configurations of Table 2.
 CONFIGS: dict[str, PolicyConfig] = {
-    "ours": PolicyConfig("ours", embedding_dim=DEFAULT_EMBEDDING_DIM, frames=DEFAULT_FRAMES),
+    "ours": PolicyConfig("ours", embedding_dim=DEFAULT_EMBEDDING_DIM, frames=DEFAULT_FRAMES, keypoints=DEFAULT_KEYPOINTS),
     "no_embedding": PolicyConfig("no_embedding", embedding_dim=0, frames=DEFAULT_FRAMES),
-    "no_stacking": PolicyConfig("no_stacking", embedding_dim=DEFAULT_EMBEDDING_DIM, frames=1),
+    "no_stacking": PolicyConfig("no_stacking", embedding_dim=DEFAULT_EMBEDDING_DIM, frames=1,
+                                keypoints=DEFAULT_KEYPOINTS),
 }
 
 
@@ -116,6 +123,62 @@ def _resize(images: torch.Tensor, size: tuple[int, int], masks: bool) -> torch.T
     return images[..., k // 2::k, k // 2::k] if masks else F.avg_pool2d(images, k)
 
 
+def item_centroids(masks: torch.Tensor, num_ids: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where each semantic id is in stacked masks: mean pixel position (u, v) ∈ [-1, 1]² and pixel count.
+
+    ``masks`` (B, n, h, w) integer ids → centroids (B, num_ids, 2) pooled over the n frames
+    (an id hidden by the arm in one frame is still found in the others) and counts (B, num_ids).
+    An id that appears in no frame gets centroid (0, 0) and count 0.
+    """
+    b, n, h, w = masks.shape
+    v, u = torch.meshgrid(torch.linspace(-1.0, 1.0, h, device=masks.device),
+                          torch.linspace(-1.0, 1.0, w, device=masks.device), indexing="ij")
+    ids = masks.long().reshape(b, n * h * w)
+    counts = torch.zeros(b, num_ids, device=masks.device).scatter_add_(1, ids, torch.ones_like(ids, dtype=torch.float32))
+    sums = [torch.zeros(b, num_ids, device=masks.device).scatter_add_(1, ids, grid.reshape(1, h * w).repeat(b, n))
+            for grid in (u, v)]
+    centroids = torch.stack(sums, dim=-1) / counts.clamp(min=1.0).unsqueeze(-1)
+    return centroids, counts
+
+
+class LanguageKeypoints(nn.Module):
+    """Where the instruction's things are in a view: K keypoints, each an item the instruction picks out.
+
+    Query k reads the instruction vector l and scores every semantic id, s_k = W_k·l;
+    a softmax over the items present in the masks gives weights a_k, and keypoint k
+    is Σ_id a_k(id)·c(id), the weighted centroid of those items (:func:`item_centroids`,
+    pooled over the stacked frames, so an item the arm hides in the newest frame is
+    still found). A query that learns to pick "the cyan star" returns the star's
+    centre. Not in the paper: labkit's addition (see the README), built on the
+    paper's inputs (the masks the aligned embedding reads).
+    """
+
+    def __init__(self, language_dim: int, num_ids: int, queries: int) -> None:
+        super().__init__()
+        self.queries, self.num_ids = queries, num_ids
+        self.query = nn.Linear(language_dim, queries * num_ids)
+
+    def forward(self, masks: torch.Tensor, language: torch.Tensor) -> torch.Tensor:
+        """(B, n, h, w) masks and (B, L) instruction vectors → (B, 2·K): (u, v) per query."""
+        centroids, counts = item_centroids(masks, self.num_ids)
+        scores = self.query(language).float().reshape(masks.shape[0], self.queries, self.num_ids)
+        present = counts > 0
+        present[:, :FIRST_ITEM_ID] = False  # background and robot are never what an instruction names
+        weights = torch.softmax(scores.masked_fill(~present.unsqueeze(1), -1e4), dim=-1)  # (B, K, ids)
+        return torch.einsum("bki,bic->bkc", weights, centroids).flatten(1)
+
+
+def keypoint_terms(keypoints: torch.Tensor, ee_state: torch.Tensor) -> torch.Tensor:
+    """Features a linear map turns into a position: keypoints and their squares, per cup state.
+
+    The camera maps table points to pixels almost linearly, and the cup state says whether
+    the target is the object (empty) or the container (holding); multiplying by it lets one
+    linear layer use the right keypoint for each.
+    """
+    q = torch.cat([keypoints, keypoints * keypoints], dim=1)
+    return (q.unsqueeze(1) * ee_state.unsqueeze(2)).flatten(1)
+
+
 class Policy(nn.Module):
     """π_θ: stacked views + instruction vector + ee_state → (pos, rot, release)."""
 
@@ -127,7 +190,15 @@ class Policy(nn.Module):
         trunk.conv1 = nn.Conv2d(config.in_channels, 64, kernel_size=7, stride=2, padding=3, bias=False)
         trunk.fc = nn.Identity()
         self.trunk = trunk
-        features = 512 * len(VIEWS) + config.language_dim + 2
+        self.keypoints = None
+        if config.keypoints:
+            if not config.embedding_dim:
+                raise ValueError("keypoints look for the named things in the aligned embedding: "
+                                 "they need embedding_dim > 0")
+            self.keypoints = LanguageKeypoints(config.language_dim, NUM_SEMANTIC_IDS, config.keypoints)
+            # a direct linear path from the keypoints to the position, beside the MLP
+            self.keypoint_pos = nn.Linear(2 * 2 * 2 * len(VIEWS) * config.keypoints, 3)
+        features = 512 * len(VIEWS) + config.language_dim + 2 + 2 * len(VIEWS) * config.keypoints
         self.head = nn.Sequential(
             nn.Linear(features, config.hidden), nn.ReLU(),
             nn.Linear(config.hidden, config.hidden), nn.ReLU(),
@@ -145,6 +216,10 @@ class Policy(nn.Module):
 
     def view_input(self, rgb: torch.Tensor, seg: torch.Tensor | None) -> torch.Tensor:
         """(B, n, H, W, 3) uint8 RGB and (B, n, H, W) masks → (B, n·(3+D), h, w) network input."""
+        return self._view(rgb, seg)[0]
+
+    def _view(self, rgb: torch.Tensor, seg: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The network input and the masks at the network's size (B, n, h, w) (None without an embedding)."""
         b, n, height, width = rgb.shape[:4]
         if n != self.config.frames:
             raise ValueError(f"this policy stacks {self.config.frames} frame(s), got {n}")
@@ -154,17 +229,24 @@ class Policy(nn.Module):
         if self.embedding is not None:
             masks = _resize(seg.reshape(b * n, 1, height, width), size, masks=True)[:, 0]
         image = aligned_input(pixels.movedim(1, -1), masks, self.embedding)  # F = [I; M'], (b·n, C, h, w)
-        return early_fusion(image.reshape(b, n, *image.shape[1:]))
+        image = image.reshape(b, n, *image.shape[1:])
+        return early_fusion(image), (masks.reshape(b, n, *size) if masks is not None else None)
 
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Predict pos (workspace units), rot (raw quaternion) and release from a batch."""
-        views = [self.view_input(batch[f"rgb_{v}"], batch.get(f"seg_{v}")) for v in VIEWS]
-        b = views[0].shape[0]
-        features = self.trunk(torch.cat(views, dim=0))  # one shared trunk, both views in one pass
-        features = torch.cat([features[:b], features[b:]], dim=1)
-        fused = torch.cat([features, batch["language"].to(features), batch["ee_state"].to(features)], dim=1)
-        out = self.head(fused)
-        return {"pos": out[:, :3], "rot": out[:, 3:7], "release": out[:, 7]}
+        views = [self._view(batch[f"rgb_{v}"], batch.get(f"seg_{v}")) for v in VIEWS]
+        b = views[0][0].shape[0]
+        features = self.trunk(torch.cat([image for image, _ in views], dim=0))  # one trunk, both views in one pass
+        language = batch["language"].to(features)
+        parts = [features[:b], features[b:], language, batch["ee_state"].to(features)]
+        pos_extra = 0.0
+        if self.keypoints is not None:
+            points = torch.cat([self.keypoints(masks, language) for _, masks in views], dim=1)
+            parts.append(points.to(features))
+            with torch.autocast(points.device.type, enabled=False):  # positions want full precision
+                pos_extra = self.keypoint_pos(keypoint_terms(points.float(), batch["ee_state"].float()))
+        out = self.head(torch.cat(parts, dim=1))
+        return {"pos": out[:, :3].float() + pos_extra, "rot": out[:, 3:7], "release": out[:, 7]}
 
     # ------------------------------------------------------------------ acting
 

@@ -44,11 +44,12 @@ class Recipe:
     lr: float = 5e-4
     lr_min: float = 1e-5
     precision: str = "auto"  # "auto": bf16 autocast where the CPU/GPU supports it, else fp32
+    keypoint_lr: float = 1e-2  # the language keypoints' queries (labkit's addition) learn faster than the rest
 
 
 RECIPES: dict[str, Recipe] = {
     "paper": Recipe("paper", epochs=450, image_size=(128, 256), eval_every=10),
-    "cpu": Recipe("cpu", epochs=60, image_size=(64, 128), eval_every=10),
+    "cpu": Recipe("cpu", epochs=20, image_size=(64, 128), eval_every=5),
     # notebooks 04-06: a minute on 2 cores (small demos at 64x128, the network sees 32x64)
     "notebook": Recipe("notebook", epochs=10, image_size=(32, 64), eval_every=10),
 }
@@ -103,6 +104,16 @@ def _batch(ds, index: np.ndarray, language: torch.Tensor, episode_of: np.ndarray
     return batch
 
 
+def _parameter_groups(policy: Policy, recipe: Recipe) -> list[dict[str, Any]]:
+    """Adam's groups: the keypoint queries at ``recipe.keypoint_lr``, everything else at ``recipe.lr``."""
+    queries = list(policy.keypoints.parameters()) if policy.keypoints is not None else []
+    ids = {id(p) for p in queries}
+    groups = [{"params": [p for p in policy.parameters() if id(p) not in ids]}]
+    if queries:
+        groups.append({"params": queries, "lr": recipe.keypoint_lr})
+    return groups
+
+
 def _fingerprint(ds) -> dict[str, Any]:
     return {"settings": ds.meta.get("settings"), "episodes": ds.episodes}  # the settings hold the seed
 
@@ -125,7 +136,7 @@ def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_e
     use_bf16 = recipe.precision == "bf16" or (recipe.precision == "auto" and bf16_available(dev))
     torch.manual_seed(seed)
     policy = Policy(config).to(dev)  # channels_last measured slower with bf16 autocast on this CPU
-    optimizer = torch.optim.Adam(policy.parameters(), lr=recipe.lr)
+    optimizer = torch.optim.Adam(_parameter_groups(policy, recipe), lr=recipe.lr)
     steps_per_epoch = math.ceil(len(ds) / recipe.batch_size)
     total_steps = max(1, epochs * steps_per_epoch)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=total_steps, eta_min=recipe.lr_min)

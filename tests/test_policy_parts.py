@@ -188,3 +188,54 @@ def test_policy_acts_in_the_env(encoder):
     assert env.action_space.contains({**action, "release": np.int64(action["release"])})
     env.step(action)
     env.close()
+
+
+# ---------------------------------------------------------------- language keypoints (labkit's addition)
+
+def test_item_centroids_by_hand():
+    from labkit.policy import item_centroids
+
+    masks = torch.zeros(1, 2, 3, 5, dtype=torch.uint8)  # 2 frames of 3x5; u spans -1..1 over 5 columns
+    masks[0, 0, 0, 0] = 7  # top-left corner in frame 0
+    masks[0, 1, 2, 4] = 7  # bottom-right corner in frame 1: pooled over frames, the centre
+    masks[0, 1, 1, 1] = 9
+    centroids, counts = item_centroids(masks, 10)
+    assert counts[0, 7] == 2 and counts[0, 9] == 1 and counts[0, 3] == 0
+    assert torch.allclose(centroids[0, 7], torch.tensor([0.0, 0.0]))
+    assert torch.allclose(centroids[0, 9], torch.tensor([-0.5, 0.0]))
+    assert torch.equal(centroids[0, 3], torch.zeros(2))  # absent: (0, 0)
+
+
+def test_language_keypoints_follow_the_scored_item():
+    from labkit.policy import LanguageKeypoints
+
+    kp = LanguageKeypoints(language_dim=4, num_ids=10, queries=1)
+    with torch.no_grad():
+        kp.query.weight.zero_()
+        kp.query.bias.zero_()
+        kp.query.weight[5, 0] = 50.0  # language feature 0 votes for id 5
+        kp.query.weight[0, 0] = 500.0  # ...and, louder, for the background, which must never be chosen
+    masks = torch.zeros(1, 1, 3, 5, dtype=torch.uint8)
+    masks[0, 0, 2, 4] = 5
+    masks[0, 0, 0, 0] = 6
+    point = kp(masks, torch.tensor([[1.0, 0.0, 0.0, 0.0]]))
+    assert point.shape == (1, 2)
+    assert torch.allclose(point, torch.tensor([[1.0, 1.0]]), atol=1e-4)  # id 5's corner
+    absent = kp(torch.zeros(1, 1, 3, 5, dtype=torch.uint8), torch.tensor([[1.0, 0.0, 0.0, 0.0]]))
+    assert torch.all(torch.isfinite(absent))  # nothing present: a finite (0, 0)-ish point, not NaN
+
+
+def test_keypoints_need_the_embedding():
+    with pytest.raises(ValueError, match="embedding_dim"):
+        Policy.from_config("no_embedding", keypoints=2)
+
+
+def test_keypoint_terms_pick_by_cup_state():
+    from labkit.policy import keypoint_terms
+
+    points = torch.tensor([[0.5, -0.5]])
+    empty = keypoint_terms(points, torch.tensor([[1.0, 0.0]]))
+    holding = keypoint_terms(points, torch.tensor([[0.0, 1.0]]))
+    assert empty.shape == holding.shape == (1, 8)
+    assert torch.equal(empty[0, 4:], torch.zeros(4)) and torch.equal(holding[0, :4], torch.zeros(4))
+    assert torch.allclose(empty[0, :4], torch.tensor([0.5, -0.5, 0.25, 0.25]))

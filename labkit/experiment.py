@@ -1,0 +1,172 @@
+"""Stage 7: the full experiment — the paper's Table 2 and Figure 3, made by one command.
+
+``python -m labkit experiment table2`` collects (or reuses) the 1000 demonstrations, trains the
+three Table 2 configurations with one recipe, validates each every k epochs on 40 episodes
+(validation seeds), tests the checkpoint validation selected on 100 held-out episodes (test
+seeds, never used for training or selection) and writes ``data/results/table2.json``. Every
+stage resumes: the demonstrations (collection is deterministic), the training runs (``last.pt``)
+and the rows already in the results file, so an interrupted experiment loses at most an epoch.
+The file is written by the run only; notebook 07 and the README read it.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from labkit.atomic import write_text
+from labkit.evaluation import VALIDATION_SEED, evaluate
+
+#: The rows of Table 2, in the paper's order.
+TABLE2_ROWS = ("ours", "no_embedding", "no_stacking")
+#: Base seed of the held-out test episodes (validation uses VALIDATION_SEED, demos their own seeds).
+TEST_SEED = 2_000_000
+#: The paper's Table 2 (RTX 2080 Ti, 450 epochs, 128x256, ~8 hours per row): best validation success.
+PAPER_TABLE2 = {"ours": 0.85, "no_embedding": 0.03, "no_stacking": 0.825}
+#: The paper's note on `ours`: about 70 % on average after epoch 200.
+PAPER_OURS_AVERAGE = 0.70
+PAPER_HARDWARE = "NVIDIA RTX 2080 Ti, 450 epochs per row (about 8 hours)"
+#: Failed test rollouts kept per row for Figure 4-style pictures.
+FAILURES_KEPT = 3
+RESULTS_FORMAT = 1
+
+
+def device_name(device: torch.device) -> str:
+    """What a row ran on, in words: the GPU's name, or the CPU model and the threads torch used."""
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    model = platform.processor() or "CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{model}, {torch.get_num_threads()} torch threads"
+
+
+def results_path(results: str | Path, recipe: str) -> Path:
+    """``table2.json`` for the cpu recipe, ``table2_<recipe>.json`` for another (e.g. the GPU paper run)."""
+    return Path(results) / ("table2.json" if recipe == "cpu" else f"table2_{recipe}.json")
+
+
+def load_table(path: str | Path) -> dict[str, Any]:
+    """A results file written by :func:`run_table2`; a clear error when it is missing or foreign."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no results at {path}: run `python -m labkit experiment table2` to make them")
+    table = json.loads(path.read_text())
+    if table.get("format") != RESULTS_FORMAT or "rows" not in table:
+        raise ValueError(f"{path} is not a labkit Table 2 results file (format {RESULTS_FORMAT})")
+    return table
+
+
+def run_table2(demos: str | Path = "data/demos", results: str | Path = "data/results",
+               runs: str | Path = "runs/table2", recipe: str = "cpu", epochs: int | None = None,
+               eval_every: int | None = None, eval_episodes: int = 40, test_episodes: int = 100,
+               test_seed: int = TEST_SEED, n_demos: int = 1000, workers: int = 2, seed: int = 0,
+               rows: tuple[str, ...] = TABLE2_ROWS, device: str | None = None,
+               checkpoint: str | Path | None = "data/checkpoints/ours.pt") -> dict[str, Any]:
+    """Collect, train, validate and test every row of Table 2; returns the results table.
+
+    Rows already in the results file with the same settings are kept, not retrained. With
+    ``checkpoint`` set, the tested ``ours`` policy is also written there in fp16 (the shipped one).
+    """
+    from labkit.demos import DemoDataset, collect_demos
+    from labkit.policy import CONFIGS, load_policy
+    from labkit.training import RECIPES, train
+
+    unknown = [r for r in rows if r not in CONFIGS]
+    if unknown:
+        raise ValueError(f"unknown Table 2 row(s) {unknown}; valid: {', '.join(CONFIGS)}")
+    if recipe not in RECIPES:
+        raise ValueError(f"unknown recipe {recipe!r}; valid: {', '.join(RECIPES)}")
+    out_file = results_path(results, recipe)
+    collect_demos(demos, n_demos, seed=seed, workers=workers)
+    dataset = DemoDataset(demos)
+    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    table: dict[str, Any] = {"format": RESULTS_FORMAT, "recipe": recipe, "rows": {}}
+    if out_file.exists():
+        table = load_table(out_file)
+    for name in rows:
+        run_dir = Path(runs) / (name if recipe == "cpu" else f"{name}_{recipe}")
+        settings = {"recipe": recipe, "epochs": epochs, "eval_every": eval_every, "eval_episodes": eval_episodes,
+                    "test_episodes": test_episodes, "test_seed": test_seed, "n_demos": n_demos, "seed": seed}
+        done = table["rows"].get(name)
+        if done and done.get("settings") == settings:
+            continue
+        trained = train(name, dataset, epochs=epochs, eval_every=eval_every, eval_episodes=eval_episodes,
+                        seed=seed, out=run_dir, recipe=recipe, device=str(dev))
+        selected = run_dir / "best.pt"
+        policy = load_policy(selected if selected.exists() else run_dir / "last.pt")
+        started = time.perf_counter()
+        test = evaluate(policy, episodes=test_episodes, seed=test_seed, exclude_seeds={int(s) for s in dataset.seeds})
+        test_s = time.perf_counter() - started
+        failures = _keep_failures(test["rollouts"], Path(results) / "failures", name)
+        history = trained.history
+        validation = [{"epoch": h["epoch"], "success_rate": h["success_rate"]} for h in history if "success_rate" in h]
+        table["rows"][name] = {
+            "config": json.loads(json.dumps(policy.config.__dict__)),
+            "settings": settings,
+            "success_best": trained.best_success,  # best validation success (what the paper's Table 2 reports)
+            "success_final": test["success_rate"],  # the selected checkpoint on the held-out test episodes
+            "test_successes": test["successes"],
+            "test_episodes": test_episodes,
+            "test_seeds": [test["seeds"][0], test["seeds"][-1]],
+            "eval_episodes": eval_episodes,
+            "validation_seed": VALIDATION_SEED,
+            "selected_epoch": max(validation, key=lambda v: v["success_rate"])["epoch"] if validation else None,
+            "epochs": history[-1]["epoch"] if history else 0,
+            "success_history": validation,
+            "loss_history": [{"epoch": h["epoch"], "loss": h["loss"]} for h in history],
+            # compute time of the run (train + validation, summed over its epochs, resumed or not) and the test
+            "wall_s": round(sum(h.get("train_s", 0.0) + h.get("eval_s", 0.0) for h in history) + test_s, 1),
+            "device": device_name(dev),
+            "demo_seed": seed,
+            "failures": failures,
+        }
+        write_text(out_file, json.dumps(table, indent=1) + "\n")
+        if checkpoint is not None and name == "ours" and recipe == "cpu":
+            policy.save(checkpoint, half=True, extra={"test": {k: table["rows"][name][k] for k in
+                                                               ("success_final", "test_episodes", "test_seeds")}})
+    return table
+
+
+def _keep_failures(rollouts, folder: Path, name: str) -> list[str]:
+    """Save the first few failed test rollouts (for the failure-case pictures); their file names."""
+    folder.mkdir(parents=True, exist_ok=True)
+    kept = []
+    for r in [r for r in rollouts if not r.success][:FAILURES_KEPT]:
+        path = folder / f"{name}_seed{r.seed}.npz"
+        r.save(path)
+        kept.append(path.name)
+    return kept
+
+
+def table_rows(table: dict[str, Any]) -> list[dict[str, Any]]:
+    """Table 2 as printable rows: ours next to the paper, per configuration."""
+    out = []
+    for name in TABLE2_ROWS:
+        row = table["rows"].get(name)
+        if row is None:
+            continue
+        out.append({"config": name, "paper_best": PAPER_TABLE2[name], "success_best": row["success_best"],
+                    "success_final": row["success_final"], "test": f"{row['test_successes']}/{row['test_episodes']}",
+                    "epochs": row["epochs"], "wall_min": round(row["wall_s"] / 60.0, 1), "device": row["device"]})
+    return out
+
+
+def format_table(table: dict[str, Any]) -> str:
+    """Table 2 as Markdown (what the README and notebook 07 show)."""
+    lines = ["| configuration | paper (best validation) | ours: best validation (40 ep.) | ours: held-out test | "
+             "epochs | compute | device |", "|---|---|---|---|---|---|---|"]
+    for r in table_rows(table):
+        lines.append(f"| {r['config']} | {r['paper_best']:.1%} | {r['success_best']:.1%} | "
+                     f"{r['success_final']:.0%} ({r['test']}) | {r['epochs']} | {r['wall_min']} min | {r['device']} |")
+    return "\n".join(lines)

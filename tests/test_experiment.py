@@ -1,0 +1,43 @@
+"""The Table 2 experiment: its bookkeeping on a tiny run, its errors, its table."""
+
+import json
+
+import pytest
+
+from labkit.experiment import TABLE2_ROWS, format_table, load_table, results_path, run_table2
+
+
+def test_bad_rows_and_recipes(tmp_path):
+    with pytest.raises(ValueError, match="valid: ours"):
+        run_table2(demos=tmp_path / "d", results=tmp_path / "r", rows=("ours", "oursss"))
+    with pytest.raises(ValueError, match="unknown recipe"):
+        run_table2(demos=tmp_path / "d", results=tmp_path / "r", recipe="gpu")
+
+
+def test_missing_and_foreign_results(tmp_path):
+    with pytest.raises(FileNotFoundError, match="experiment table2"):
+        load_table(tmp_path / "table2.json")
+    (tmp_path / "table2.json").write_text(json.dumps({"rows": []}))
+    with pytest.raises(ValueError, match="not a labkit Table 2"):
+        load_table(tmp_path / "table2.json")
+    assert results_path(tmp_path, "cpu").name == "table2.json"
+    assert results_path(tmp_path, "paper").name == "table2_paper.json"
+
+
+def test_tiny_run_writes_rows_resumes_and_ships(tmp_path):
+    kwargs = dict(demos=tmp_path / "demos", results=tmp_path / "results", runs=tmp_path / "runs", epochs=1,
+                  eval_every=1, eval_episodes=1, test_episodes=2, n_demos=3, rows=("no_stacking",),
+                  checkpoint=tmp_path / "ours.pt")
+    table = run_table2(**kwargs)
+    row = table["rows"]["no_stacking"]
+    assert row["test_episodes"] == 2 and 0 <= row["success_final"] <= 1
+    assert row["success_history"] and row["epochs"] == 1 and row["wall_s"] > 0
+    assert row["test_seeds"][0] >= 2_000_000 and len(row["failures"]) == 2 - row["test_successes"]
+    stored = load_table(tmp_path / "results" / "table2.json")
+    assert stored == json.loads(json.dumps(table))
+    mtime = (tmp_path / "results" / "table2.json").stat().st_mtime_ns
+    run_table2(**kwargs)  # a finished row with the same settings is kept, not retrained
+    assert (tmp_path / "results" / "table2.json").stat().st_mtime_ns == mtime
+    assert not (tmp_path / "ours.pt").exists()  # only the ours row ships a checkpoint
+    text = format_table(stored)
+    assert "no_stacking" in text and "82.5%" in text and set(TABLE2_ROWS) >= set(stored["rows"])
