@@ -37,6 +37,10 @@ __all__ = [
     "check_bc_loss",
     "check_stack_frames",
     "check_early_fusion",
+    "check_cosine_similarity",
+    "check_mean_pool",
+    "check_success_interval",
+    "check_average_success",
 ]
 
 #: Absolute tolerance for answers in metres or unitless numbers (float64 round-off is far below).
@@ -717,3 +721,200 @@ def check_early_fusion(fn: Callable[[Any], Any]) -> None:
             mistake = "its pixels are mixed up: only the frame and channel axes are merged, in that order"
         raise CheckFailed(f"early_fusion is wrong for {on}: {mistake}.")
     return _passed("early_fusion", len(cases))
+
+
+# --------------------------------------------------------------------------- 06 language conditioning
+
+
+def _as_tensor(got: Any) -> Any:
+    """A student's answer as a float tensor, or None when it is not a tensor or an array."""
+    import torch
+
+    if isinstance(got, torch.Tensor):
+        return got.detach().float()
+    if isinstance(got, np.ndarray):
+        return torch.from_numpy(got).float()
+    return None
+
+
+def check_cosine_similarity(fn: Callable[[Any, Any], Any]) -> None:
+    """Check ``fn(a, b) -> (n, m)`` cosines between the rows of ``a`` (n, d) and of ``b`` (m, d).
+
+    The reference is :func:`labkit.language.cosine_similarity`.
+    """
+    import torch
+
+    from labkit.language import cosine_similarity
+
+    generator = torch.Generator().manual_seed(6)
+
+    def rows(n: int, d: int, scale: float) -> torch.Tensor:
+        return torch.randn(n, d, generator=generator) * scale
+
+    a1 = rows(1, 5, 3.0)
+    # (the input in words, a, b); the square b comes first, so a missing transpose shows as such
+    cases = [
+        ("a of shape (2, 3) and b of shape (3, 3)", rows(2, 3, 2.0), rows(3, 3, 0.5)),
+        ("a of shape (3, 4) and b of shape (2, 4)", rows(3, 4, 4.0), rows(2, 4, 1.5)),
+        ("a of shape (1, 5) and b of shape (3, 5) whose row 1 is 10·a and row 2 is -a",
+         a1, torch.cat([rows(1, 5, 1.0), 10.0 * a1, -a1])),
+    ]
+    for what, a, b in cases:
+        got_raw = _call("cosine_similarity", fn, a.clone(), b.clone(), on=f"for {what}")
+        want = cosine_similarity(a, b)
+        got = _as_tensor(got_raw)
+        if got is None:
+            raise CheckFailed(f"cosine_similarity returned {type(got_raw).__name__} for {what}; return a tensor")
+        if tuple(got.shape) != tuple(want.shape):
+            if tuple(got.shape) == tuple(want.T.shape):
+                mistake = "rows and columns are swapped: entry (i, j) is row i of a against row j of b"
+            else:
+                mistake = "the result has one row per row of a and one column per row of b, (n, m)"
+            raise CheckFailed(f"cosine_similarity returned shape {tuple(got.shape)} for {what}: {mistake}.")
+        if torch.allclose(got, want, atol=TENSOR_ATOL):
+            continue
+
+        def unit(x: torch.Tensor, dim: int) -> torch.Tensor:
+            return x / x.norm(dim=dim, keepdim=True)
+
+        if torch.allclose(got, a @ b.T, atol=1e-4):
+            mistake = (f"these are plain dot products u·v (yours reach {float(got.abs().max()):.2f}): divide each "
+                       "vector by its length, ‖u‖ ‖v‖, so that a cosine lies in [-1, 1]")
+        elif torch.allclose(got, unit(a, 0) @ unit(b, 0).T, atol=1e-4):
+            mistake = ("it divides each column by its norm (dim=0); a vector is a row here, so take each row's "
+                       "norm, over the last axis (dim=-1)")
+        elif b.shape[0] == b.shape[1] and torch.allclose(got, unit(a, -1) @ unit(b, -1), atol=1e-4):
+            mistake = ("it multiplies by b, not by its transpose: entry (i, j) is the dot product of row i of a "
+                       "and row j of b, so a @ b.T")
+        elif torch.allclose(got, unit(a, -1) @ b.T, atol=1e-4) or torch.allclose(got, a @ unit(b, -1).T, atol=1e-4):
+            mistake = "only one of a and b is normalised; the cosine divides by both lengths"
+        else:
+            mistake = "it is not u·v / (‖u‖ ‖v‖) for each row u of a and row v of b"
+        raise CheckFailed(f"cosine_similarity is wrong for {what}: {mistake}.")
+    return _passed("cosine_similarity", len(cases))
+
+
+def check_mean_pool(fn: Callable[[Any, Any], Any]) -> None:
+    """Check ``fn(token_vectors, attention_mask) -> (B, d)``: each text's mean over its real tokens.
+
+    ``token_vectors`` is (B, T, d) float, ``attention_mask`` (B, T) integers, 1 for a real token and 0
+    for padding, as the tokenizer gives them. The reference is :func:`labkit.language.mean_pool`.
+    """
+    import torch
+
+    from labkit.language import mean_pool
+
+    generator = torch.Generator().manual_seed(66)
+
+    def batch(lengths: Sequence[int], d: int) -> tuple[torch.Tensor, torch.Tensor]:
+        t = max(lengths)
+        vectors = torch.randn(len(lengths), t, d, generator=generator)
+        mask = torch.tensor([[1] * n + [0] * (t - n) for n in lengths], dtype=torch.int64)
+        vectors = vectors + 5.0 * (1 - mask).unsqueeze(-1)  # padding vectors are not zero in a transformer either
+        return vectors, mask
+
+    # (the input in words, token lengths, d)
+    cases = [
+        ("one text of 3 tokens, no padding (B, T, d) = (1, 3, 4)", (3,), 4),
+        ("two texts of 5 and 3 tokens, the second padded to T = 5, d = 6", (5, 3), 6),
+        ("three texts of 2, 4 and 3 tokens, padded to T = 4, d = 4", (2, 4, 3), 4),
+    ]
+    for what, lengths, d in cases:
+        vectors, mask = batch(lengths, d)
+        got_raw = _call("mean_pool", fn, vectors.clone(), mask.clone(), on=f"for {what}")
+        want = mean_pool(vectors, mask)
+        got = _as_tensor(got_raw)
+        if got is None:
+            raise CheckFailed(f"mean_pool returned {type(got_raw).__name__} for {what}; return a tensor")
+        m = mask.unsqueeze(-1).float()
+        if tuple(got.shape) != tuple(want.shape):
+            if tuple(got.shape) == tuple(mask.shape):
+                mistake = ("it averages over the vector axis (d); average over the token axis (dim 1), so each "
+                           "text keeps a d-dimensional vector")
+            else:
+                mistake = "the result is one d-dimensional vector per text, (B, d): average over the token axis (dim 1)"
+            raise CheckFailed(f"mean_pool returned shape {tuple(got.shape)} for {what}: {mistake}.")
+        if torch.allclose(got, want, atol=TENSOR_ATOL):
+            continue
+        if torch.allclose(got, vectors.mean(dim=1), atol=1e-4):
+            mistake = ("the padding tokens are included: their vectors are not zero, so multiply by the mask "
+                       "before summing, m_t·h_t")
+        elif torch.allclose(got, (vectors * m).sum(dim=1) / vectors.shape[1], atol=1e-4):
+            mistake = ("it divides by T, the padded length, so a text in a batch with longer ones shrinks; divide "
+                       "by its number of real tokens, Σ_t m_t")
+        elif torch.allclose(got, (vectors * m).sum(dim=1), atol=1e-4):
+            mistake = "it is the sum over the real tokens; divide by their number, Σ_t m_t"
+        elif got.shape[1] == vectors.shape[1] and torch.allclose(
+                got, (vectors * m).sum(dim=2) / m.sum(dim=1), atol=1e-4):
+            mistake = "it sums over the vector axis (d); the mean runs over the token axis (dim 1)"
+        else:
+            mistake = "it is not Σ_t m_t h_t / Σ_t m_t, the mean of each text's real token vectors"
+        raise CheckFailed(f"mean_pool is wrong for {what}: {mistake}.")
+    return _passed("mean_pool", len(cases))
+
+
+# --------------------------------------------------------------------------- notebook 07: the full experiment
+
+def check_success_interval(fn: Callable[[int, int], tuple[float, float]]) -> None:
+    """Check ``fn(successes, episodes) -> (low, high)``: the Wilson score 95 % interval of a success rate.
+
+    The reference is :func:`labkit.evaluation.success_interval`.
+    """
+    from labkit.evaluation import Z_95, success_interval
+
+    cases = [(85, 100), (50, 100), (0, 100), (100, 100), (3, 40), (1, 1)]
+    for k, n in cases:
+        on = f"{k}/{n} successes"
+        got = _call("success_interval", fn, k, n, on=f"for {on}")
+        want = success_interval(k, n)
+        try:
+            low, high = (float(v) for v in got)
+        except (TypeError, ValueError):
+            raise CheckFailed(f"success_interval returned {got!r} for {on}; return two numbers (low, high)") from None
+        if _close((low, high), want, atol=1e-4):
+            continue
+        p = k / n
+        wald = (p - Z_95 * np.sqrt(p * (1 - p) / n), p + Z_95 * np.sqrt(p * (1 - p) / n))
+        if _close((low, high), wald, atol=1e-4) or _close((low, high), np.clip(wald, 0, 1), atol=1e-4):
+            mistake = ("that is the normal (Wald) interval p ± z·sqrt(p(1-p)/n); use Wilson's, whose centre is "
+                       "pulled towards 1/2 and which does not collapse at 0/n or n/n")
+        elif _close((low, high), (100 * want[0], 100 * want[1]), atol=1e-2):
+            mistake = "it is in percent; return fractions between 0 and 1"
+        elif low > high:
+            mistake = "low is above high"
+        elif low < 0 or high > 1:
+            mistake = "a success rate's interval must stay inside [0, 1]"
+        else:
+            mistake = "the Wilson centre is (p + z²/2n)/(1 + z²/n), the half-width z·sqrt(p(1-p)/n + z²/4n²)/(1 + z²/n)"
+        raise CheckFailed(f"success_interval returned ({low:.4f}, {high:.4f}) for {on}: {mistake}.")
+    return _passed("success_interval", len(cases))
+
+
+def check_average_success(fn: Callable[[list[dict], int], float]) -> None:
+    """Check ``fn(history, from_epoch) -> float``: mean validation success of the evaluations at epochs >= from_epoch.
+
+    A training history has one record per epoch; only some carry a ``success_rate`` (every k epochs).
+    """
+    history = [{"epoch": e, "loss": 1.0 / e} for e in range(1, 21)]
+    for record, rate in zip(history[4::5], (0.2, 0.5, 0.75, 0.9)):
+        record["success_rate"] = rate
+    cases = [(1, (0.2 + 0.5 + 0.75 + 0.9) / 4), (10, (0.5 + 0.75 + 0.9) / 3), (11, (0.75 + 0.9) / 2), (20, 0.9)]
+    for from_epoch, want in cases:
+        on = f"from epoch {from_epoch} of a 20-epoch history evaluated every 5 epochs"
+        got = _call("average_success", fn, [dict(h) for h in history], from_epoch, on=f"for {on}")
+        try:
+            got = float(got)
+        except (TypeError, ValueError):
+            raise CheckFailed(f"average_success returned {got!r} {on}; return one number") from None
+        if abs(got - want) < ATOL:
+            continue
+        evaluated = [h for h in history if "success_rate" in h]
+        strict = [h["success_rate"] for h in evaluated if h["epoch"] > from_epoch]
+        if strict and abs(got - np.mean(strict)) < ATOL:
+            mistake = f"it leaves out the evaluation at epoch {from_epoch} itself; 'from' includes it"
+        elif abs(got - np.mean([h.get("success_rate", 0.0) for h in history if h["epoch"] >= from_epoch])) < ATOL:
+            mistake = "it counts epochs without an evaluation as 0 % success; average only the evaluated ones"
+        else:
+            mistake = "average the success_rate of the records that have one, at epochs from from_epoch on"
+        raise CheckFailed(f"average_success returned {got:.4f} {on}: {mistake}.")
+    return _passed("average_success", len(cases))

@@ -92,6 +92,9 @@ class Camera:
 
 
 #: Top-down, nearly orthographic: high up with a narrow field; the robot is at the image top.
+#: Actions an episode may take before it is truncated (the oracle needs 4).
+DEFAULT_ACTION_BUDGET = 8
+
 TOP_CAMERA = Camera(eye_m=(0.5, 0.0, 1.6), target_m=(0.5, 0.0, 0.0), up=(-1.0, 0.0, 0.0), fov_deg=18.0)
 #: Oblique, from the far side of the table looking back at the robot (like Ravens' front camera).
 FRONT_CAMERA = Camera(eye_m=(1.15, 0.0, 0.55), target_m=(0.45, 0.0, 0.03), up=(0.0, 0.0, 1.0), fov_deg=36.0)
@@ -182,7 +185,7 @@ class PutInEnv(gym.Env):
         self,
         n_distractors: int = 1,
         image_size: tuple[int, int] = (128, 256),
-        action_budget: int = 8,
+        action_budget: int = DEFAULT_ACTION_BUDGET,
         move_step_budget: int = 480,
         render_mode: str | None = None,
     ) -> None:

@@ -138,3 +138,22 @@ def as_json(result: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in result.items() if k != "rollouts"}
 
 
+
+
+#: The normal quantile of a two-sided 95 % interval.
+Z_95 = 1.959964
+
+
+def success_interval(successes: int, episodes: int, z: float = Z_95) -> tuple[float, float]:
+    """Wilson score interval of a success rate (95 % by default): what ``k/n`` episodes say about p.
+
+    Unlike the textbook p ± z·sqrt(p(1-p)/n) it stays inside [0, 1] and does not collapse to a
+    point at 0/n or n/n. 85/100 gives about (0.77, 0.91): two runs of 100 episodes that differ by
+    a few successes do not differ.
+    """
+    if episodes < 1 or not 0 <= successes <= episodes:
+        raise ValueError(f"need 0 <= successes <= episodes and episodes >= 1, got {successes}/{episodes}")
+    p = successes / episodes
+    centre = (p + z * z / (2 * episodes)) / (1 + z * z / episodes)
+    half = z * np.sqrt(p * (1 - p) / episodes + z * z / (4 * episodes * episodes)) / (1 + z * z / episodes)
+    return float(max(0.0, centre - half)), float(min(1.0, centre + half))

@@ -34,6 +34,10 @@ PAPER_HARDWARE = "NVIDIA RTX 2080 Ti, 450 epochs per row (about 8 hours)"
 #: Failed test rollouts kept per row for Figure 4-style pictures.
 FAILURES_KEPT = 3
 RESULTS_FORMAT = 1
+#: Held-out episodes notebook 07 rolls out live, and its homework's sweep.
+NOTEBOOK_LIVE_EPISODES = 3
+HOMEWORK_DISTRACTORS = (1, 3)
+HOMEWORK_EPISODES = 5
 
 
 def device_name(device: torch.device) -> str:
@@ -170,3 +174,35 @@ def format_table(table: dict[str, Any]) -> str:
         lines.append(f"| {r['config']} | {r['paper_best']:.1%} | {r['success_best']:.1%} | "
                      f"{r['success_final']:.0%} ({r['test']}) | {r['epochs']} | {r['wall_min']} min | {r['device']} |")
     return "\n".join(lines)
+
+
+def failure_kind(rollout) -> str:
+    """Why a rollout failed, in the paper's Figure 4 terms, read from what the cup held at each step."""
+    from labkit.catalog import parse_instruction
+
+    if rollout.success:
+        return "success"
+    named = " ".join(parse_instruction(rollout.instruction).pick)
+    held = [info.get("holding") for info in rollout.infos if info.get("holding")]
+    if not held:
+        return "never gripped anything (missed the object)"
+    if named not in held:
+        return "gripped the wrong item"
+    if rollout.failure:
+        return f"held the named object, then: {rollout.failure}"
+    return "held the named object but did not leave it in the container"
+
+
+def load_failures(table: dict[str, Any], results: str | Path, row: str) -> list:
+    """The failed test rollouts a row kept (files under ``results/failures``)."""
+    from labkit.evaluation import Rollout
+
+    return [Rollout.load(Path(results) / "failures" / name) for name in table["rows"][row]["failures"]]
+
+
+def average_success(history: list[dict[str, Any]], from_epoch: int) -> float:
+    """Mean validation success of the evaluations at epochs >= ``from_epoch`` (the paper's "average after 200")."""
+    rates = [h["success_rate"] for h in history if "success_rate" in h and h["epoch"] >= from_epoch]
+    if not rates:
+        raise ValueError(f"no evaluation at or after epoch {from_epoch}")
+    return sum(rates) / len(rates)

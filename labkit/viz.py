@@ -320,3 +320,48 @@ def rollout_film_strip(rollout, view: str = "both") -> Figure:
     captions = ["start"] + [f"after action {t}" for t in range(1, len(rollout.observations))]
     title = f"{rollout.instruction!r} (seed {rollout.seed}): {rollout_outcome(rollout)}"
     return film_strip(rollout.observations, view=view, captions=captions, title=title)
+
+
+# --------------------------------------------------------------------------- the full experiment (Table 2)
+
+def success_curves(table: Mapping, paper: Mapping[str, float] | None = None) -> Figure:
+    """Figure 3: validation success rate against epoch for every Table 2 row of a results table.
+
+    ``table`` is what :func:`labkit.experiment.load_table` returns; ``paper`` (config → best
+    success) draws the paper's figures as dashed lines of the same colour.
+    """
+    fig, ax = plt.subplots(figsize=(6.5, 3.6), constrained_layout=True)
+    for i, (name, row) in enumerate(table["rows"].items()):
+        history = row["success_history"]
+        color = f"C{i}"
+        ax.plot([h["epoch"] for h in history], [100 * h["success_rate"] for h in history], marker="o",
+                color=color, label=f"{name} (test {100 * row['success_final']:.0f} %)")
+        if paper and name in paper:
+            ax.axhline(100 * paper[name], color=color, linestyle="--", linewidth=1, alpha=0.7)
+    ax.set_xlabel("epoch")
+    ax.set_ylabel(f"validation success (%), {next(iter(table['rows'].values()))['eval_episodes']} episodes")
+    ax.set_ylim(-3, 103)
+    ax.grid(alpha=0.3)
+    ax.legend(frameon=False, fontsize=8, loc="lower right",
+              title="dashed: the paper's best" if paper else None, title_fontsize=8)
+    return _finish(fig)
+
+
+def failure_cases(rollouts: Sequence, view: str = "top", max_frames: int = 5) -> Figure:
+    """Figure 4: failed rollouts, one row each, their frames left to right, with instruction and outcome."""
+    if not rollouts:
+        raise ValueError("no rollouts to show (a row with no failures has nothing to draw)")
+    if view not in ("top", "front"):
+        raise ValueError(f"view must be 'top' or 'front', got {view!r}")
+    cols = min(max_frames, max(len(r.observations) for r in rollouts))
+    fig, axes = plt.subplots(len(rollouts), cols, figsize=(2.3 * cols, 1.45 * len(rollouts) + 0.3),
+                             squeeze=False, constrained_layout=True)
+    for r, (rollout, row) in enumerate(zip(rollouts, axes)):
+        for t, ax in enumerate(row):
+            ax.set_axis_off()
+            if t < len(rollout.observations):
+                ax.imshow(rollout.observations[t][f"rgb_{view}"])
+                ax.set_title("start" if t == 0 else f"after action {t}", fontsize=7)
+        row[0].text(0.0, 1.32, f"{rollout.instruction!r} (seed {rollout.seed}): {rollout_outcome(rollout)}",
+                    transform=row[0].transAxes, fontsize=8, ha="left")
+    return _finish(fig)

@@ -324,3 +324,39 @@ def test_early_fusion(capsys: pytest.CaptureFixture[str]) -> None:
     fails(checks.check_early_fusion, lambda f: f.reshape(-1, *f.shape[2:]), r"\(B, n·C, H, W\)")
     fails(checks.check_early_fusion, lambda f: f.permute(0, 1, 2, 4, 3).reshape(f.shape[0], -1, *f.shape[3:]),
           "pixels are mixed up")
+
+
+# --------------------------------------------------------------------------- notebook 07
+
+def test_check_success_interval(capsys: pytest.CaptureFixture[str]) -> None:
+    from labkit.evaluation import Z_95, success_interval
+
+    passes(checks.check_success_interval, success_interval, capsys)
+
+    def wald(k, n):
+        p = k / n
+        half = Z_95 * np.sqrt(p * (1 - p) / n)
+        return p - half, p + half
+
+    fails(checks.check_success_interval, wald, "85/100", "Wald", "Wilson")
+    fails(checks.check_success_interval, lambda k, n: tuple(100 * v for v in success_interval(k, n)), "percent")
+    fails(checks.check_success_interval, lambda k, n: success_interval(k, n)[::-1], "low is above high")
+    fails(checks.check_success_interval, lambda k, n: k / n, "two numbers")
+
+
+def test_check_average_success(capsys: pytest.CaptureFixture[str]) -> None:
+    from labkit.experiment import average_success
+
+    passes(checks.check_average_success, average_success, capsys)
+
+    def strict(history, from_epoch):
+        rates = [h["success_rate"] for h in history if "success_rate" in h and h["epoch"] > from_epoch]
+        return sum(rates) / len(rates)
+
+    def zeros(history, from_epoch):
+        rates = [h.get("success_rate", 0.0) for h in history if h["epoch"] >= from_epoch]
+        return sum(rates) / len(rates)
+
+    fails(checks.check_average_success, strict, "from epoch 10", "leaves out")
+    fails(checks.check_average_success, zeros, "as 0 %")
+    fails(checks.check_average_success, lambda h, e: max(r.get("success_rate", 0) for r in h), "average")
