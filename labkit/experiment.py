@@ -135,6 +135,8 @@ def run_table2(demos: str | Path = "data/demos", results: str | Path = "data/res
             "demo_seed": seed,
             "failures": failures,
         }
+        if out_file.exists():  # another process may have finished other rows meanwhile: keep them
+            table["rows"] = {**load_table(out_file)["rows"], name: table["rows"][name]}
         write_text(out_file, json.dumps(table, indent=1) + "\n")
         if checkpoint is not None and name == "ours" and recipe == "cpu":
             policy.save(checkpoint, half=True, extra={"test": {k: table["rows"][name][k] for k in
