@@ -821,7 +821,13 @@ def check_mean_pool(fn: Callable[[Any, Any], Any]) -> None:
     ]
     for what, lengths, d in cases:
         vectors, mask = batch(lengths, d)
-        got_raw = _call("mean_pool", fn, vectors.clone(), mask.clone(), on=f"for {what}")
+        try:
+            got_raw = _call("mean_pool", fn, vectors.clone(), mask.clone(), on=f"for {what}")
+        except CheckFailed as failed:
+            if "must match the size" not in str(failed):
+                raise
+            raise CheckFailed(f"{failed}; the number of real tokens per text, (B,), divides (B, d) vectors only "
+                              "with its axis kept: sum(dim=1, keepdim=True)") from failed.__cause__
         want = mean_pool(vectors, mask)
         got = _as_tensor(got_raw)
         if got is None:

@@ -65,11 +65,22 @@ class LanguageEncoder:
         self._cache: dict[str, torch.Tensor] = {}
 
     @torch.no_grad()
-    def _encode_uncached(self, texts: list[str]) -> torch.Tensor:
+    def token_vectors(self, texts: str | Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        """The transformer's vector of every token, (B, T, dim), and the attention mask, (B, T).
+
+        Texts of a batch are padded to the longest one's T tokens; the mask is 1 for a real token
+        and 0 for padding. :func:`mean_pool` turns the two into one vector per text.
+        """
+        texts = [texts] if isinstance(texts, str) else list(texts)
         batch = self.tokenizer(texts, padding=True, truncation=True, return_tensors="pt")
-        hidden = self.model(**batch).last_hidden_state
-        mask = batch["attention_mask"].unsqueeze(-1).to(hidden.dtype)
-        return (hidden * mask).sum(dim=1) / mask.sum(dim=1).clamp(min=1.0)  # mean over real tokens
+        return self.model(**batch).last_hidden_state, batch["attention_mask"]
+
+    def tokens(self, text: str) -> list[str]:
+        """The tokens the transformer reads for ``text``, its [CLS] and [SEP] markers included."""
+        return self.tokenizer.convert_ids_to_tokens(self.tokenizer(text)["input_ids"])
+
+    def _encode_uncached(self, texts: list[str]) -> torch.Tensor:
+        return mean_pool(*self.token_vectors(texts))
 
     def encode(self, texts: str | Sequence[str]) -> torch.Tensor:
         """One float32 vector per text (a single string gives a batch of one)."""
@@ -89,6 +100,16 @@ class LanguageEncoder:
     def cache_size(self) -> int:
         """How many distinct instructions have been encoded so far."""
         return len(self._cache)
+
+
+def mean_pool(token_vectors: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
+    """(B, T, d) token vectors and a (B, T) mask of 1s (real tokens) and 0s (padding) → (B, d).
+
+    v_y = Σ_t m_t h_t / Σ_t m_t: the mean over a text's real tokens only, so a sentence's vector does
+    not depend on how much padding its batch needed. A text with no real token gets a zero vector.
+    """
+    mask = attention_mask.unsqueeze(-1).to(token_vectors.dtype)
+    return (token_vectors * mask).sum(dim=1) / mask.sum(dim=1).clamp(min=1.0)
 
 
 def cosine_similarity(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

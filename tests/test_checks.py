@@ -326,6 +326,58 @@ def test_early_fusion(capsys: pytest.CaptureFixture[str]) -> None:
           "pixels are mixed up")
 
 
+# --------------------------------------------------------------------------- 06
+
+
+def test_cosine_similarity(capsys: pytest.CaptureFixture[str]) -> None:
+    from labkit import language
+
+    passes(checks.check_cosine_similarity, language.cosine_similarity, capsys)
+
+    def unit(x, dim=-1):
+        return x / x.norm(dim=dim, keepdim=True)
+
+    message = fails(checks.check_cosine_similarity, lambda a, b: a @ b.T, r"b of shape \(3, 3\)", "plain dot products",
+                    r"\[-1, 1\]")
+    fails(checks.check_cosine_similarity, lambda a, b: unit(a, 0) @ unit(b, 0).T, "each column", "dim=-1")
+    fails(checks.check_cosine_similarity, lambda a, b: unit(a) @ unit(b), r"b of shape \(3, 3\)", r"a @ b\.T")
+    fails(checks.check_cosine_similarity, lambda a, b: unit(a) @ b.T, "only one of a and b")
+    fails(checks.check_cosine_similarity, lambda a, b: unit(b) @ unit(a).T, "swapped")
+    fails(checks.check_cosine_similarity, lambda a, b: (unit(a) @ unit(b).T).tolist(), "return a tensor")
+    # The feedback shows the answer's numbers, never a cosine it should have found (those lie in [-1, 1]).
+    assert all(abs(float(x)) > 1 for x in re.findall(r"-?\d+\.\d+", message)), message
+
+
+def test_mean_pool(capsys: pytest.CaptureFixture[str]) -> None:
+    from labkit import language
+
+    passes(checks.check_mean_pool, language.mean_pool, capsys)
+
+    def with_padding(h, mask):
+        return h.mean(dim=1)
+
+    def padded_length(h, mask):
+        return (h * mask.unsqueeze(-1)).sum(dim=1) / h.shape[1]
+
+    def summed(h, mask):
+        return (h * mask.unsqueeze(-1)).sum(dim=1)
+
+    def vector_axis(h, mask):
+        return (h * mask.unsqueeze(-1)).mean(dim=-1)
+
+    def batch_axis(h, mask):
+        return (h * mask.unsqueeze(-1)).sum(dim=0) / mask.sum(dim=0).unsqueeze(-1)
+
+    fails(checks.check_mean_pool, with_padding, "5 and 3 tokens", "padding tokens are included")
+    fails(checks.check_mean_pool, padded_length, "5 and 3 tokens", "divides by T", "real tokens")
+    fails(checks.check_mean_pool, summed, "one text of 3 tokens", "the sum over the real tokens")
+    fails(checks.check_mean_pool, vector_axis, r"shape \(1, 3\)", "vector axis", "token axis")
+    fails(checks.check_mean_pool, batch_axis, r"shape \(3, 4\)", r"\(B, d\)")
+    fails(checks.check_mean_pool, lambda h, mask: (h * mask.unsqueeze(-1)).sum(dim=1) / mask.sum(dim=1),
+          "raised RuntimeError", "keepdim=True")  # (B, d) / (B,) broadcasts wrongly
+    fails(checks.check_mean_pool, lambda h, mask: language.mean_pool(h, mask).numpy().tolist(), "return a tensor")
+
+
 # --------------------------------------------------------------------------- notebook 07
 
 def test_check_success_interval(capsys: pytest.CaptureFixture[str]) -> None:

@@ -98,6 +98,20 @@ def test_language_model_errors(tmp_path):
         LanguageEncoder("distilbert-base-uncased-not-in-cache")
 
 
+def test_mean_pool_is_the_encoders_pooling() -> None:
+    """The encoder's vector of a text is mean_pool of its token vectors, whatever the batch's padding."""
+    from labkit import language
+
+    encoder = language.shared_encoder()
+    texts = ["put the cyan star into the pink pan", "put the red L-shaped block into the green bowl"]
+    vectors, mask = encoder.token_vectors(texts)
+    assert mask[0].sum() < mask[1].sum()  # the first text is padded
+    assert torch.equal(language.mean_pool(*encoder.token_vectors(texts[:1]))[0], encoder.encode(texts[0])[0])
+    assert torch.allclose(language.mean_pool(vectors, mask), encoder.encode(texts), atol=1e-5)
+    assert not torch.allclose(vectors.mean(dim=1)[0], encoder.encode(texts[0])[0], atol=1e-3)
+    assert encoder.tokens(texts[0])[0] == "[CLS]" and encoder.tokens(texts[0])[-1] == "[SEP]"
+
+
 # ------------------------------------------------------------------ the policy
 
 def _batch(config, b=2, size=(32, 64)):
