@@ -226,8 +226,11 @@ def execute_notebook(path: str | Path, timeout_s: int = 600) -> None:
 
     Runs like ``pytest --nbval`` will: kernel ``python3``, the notebook's folder as working
     directory, :func:`notebook_env`. Execution counts are kept (nbval skips cells without one);
-    per-cell timestamps are dropped. The file is replaced atomically, and left as it was when a
-    cell fails (``nbclient.exceptions.CellExecutionError``) or times out.
+    per-cell timestamps are dropped, and so is the widgets' state (notebook metadata
+    ``"widgets"``): a replay's state holds every frame as a PNG (about 100 KB in notebook 06),
+    would change on every run, and nbval never reads it; each widget's output keeps its film
+    strip and summary (:mod:`labkit.widgets`). The file is replaced atomically, and left as it was
+    when a cell fails (``nbclient.exceptions.CellExecutionError``) or times out.
     """
     from nbclient import NotebookClient  # imported here: only this function needs a kernel
 
@@ -238,9 +241,11 @@ def execute_notebook(path: str | Path, timeout_s: int = 600) -> None:
         timeout=timeout_s,
         kernel_name="python3",
         record_timing=False,
+        store_widget_state=False,
         resources={"metadata": {"path": str(path.parent.resolve())}},
     )
     client.execute(env=notebook_env())
+    nb.metadata.pop("widgets", None)  # also a state saved by Jupyter before
     for cell in nb.cells:
         cell.metadata.pop("execution", None)
     _write_atomic(nb, path)

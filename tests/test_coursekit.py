@@ -329,11 +329,24 @@ def test_execute_notebook_then_nbval(tmp_path: Path, monkeypatch: pytest.MonkeyP
     assert with_conftest.returncode == 0, with_conftest.stdout + with_conftest.stderr
 
 
+def test_execute_notebook_drops_widget_state(tmp_path: Path) -> None:
+    """A widget's output keeps its view; the widgets' state (large, new on every run) leaves the notebook."""
+    path = tmp_path / "widget.ipynb"
+    nb = new_notebook(cells=[new_code_cell("import ipywidgets\nipywidgets.IntSlider(3)")])
+    nb.metadata["widgets"] = {"application/vnd.jupyter.widget-state+json": {"state": {}}}  # as Jupyter saves it
+    nbformat.write(nb, path)
+    coursekit.execute_notebook(path, timeout_s=60)
+    nb = nbformat.read(path, as_version=4)
+    assert "widgets" not in nb.metadata
+    (output,) = nb.cells[0].outputs
+    assert "application/vnd.jupyter.widget-view+json" in output.data and "IntSlider" in output.data["text/plain"]
+
+
 # --------------------------------------------------------------------------- the course's notebooks
 
 #: Notebooks whose exercises and homework are still to be written (xfail, strict: remove the entry
 #: once the notebook follows the course kit's structure).
-PENDING = {"06_language_conditioning.ipynb": "notebook 06: more exercises and a homework to come"}
+PENDING: dict[str, str] = {}
 COURSE = sorted((REPO / "solutions").glob("[0-9][0-9]_*.ipynb"))
 
 
