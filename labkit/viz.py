@@ -354,14 +354,12 @@ def failure_cases(rollouts: Sequence, view: str = "top", max_frames: int = 5) ->
     if view not in ("top", "front"):
         raise ValueError(f"view must be 'top' or 'front', got {view!r}")
     cols = min(max_frames, max(len(r.observations) for r in rollouts))
-    fig, axes = plt.subplots(len(rollouts), cols, figsize=(2.3 * cols, 1.45 * len(rollouts) + 0.3),
-                             squeeze=False, constrained_layout=True)
-    for r, (rollout, row) in enumerate(zip(rollouts, axes)):
-        for t, ax in enumerate(row):
+    fig = plt.figure(figsize=(2.3 * cols, 1.6 * len(rollouts)), constrained_layout=True)
+    for rollout, sub in zip(rollouts, np.atleast_1d(fig.subfigures(len(rollouts), 1))):
+        sub.suptitle(f"{rollout.instruction!r} (seed {rollout.seed}): {rollout_outcome(rollout)}", fontsize=8)
+        for t, ax in enumerate(sub.subplots(1, cols)):
             ax.set_axis_off()
             if t < len(rollout.observations):
                 ax.imshow(rollout.observations[t][f"rgb_{view}"])
                 ax.set_title("start" if t == 0 else f"after action {t}", fontsize=7)
-        row[0].text(0.0, 1.32, f"{rollout.instruction!r} (seed {rollout.seed}): {rollout_outcome(rollout)}",
-                    transform=row[0].transAxes, fontsize=8, ha="left")
     return _finish(fig)
