@@ -248,7 +248,22 @@ def execute_notebook(path: str | Path, timeout_s: int = 600) -> None:
     nb.metadata.pop("widgets", None)  # also a state saved by Jupyter before
     for cell in nb.cells:
         cell.metadata.pop("execution", None)
+        for output in cell.get("outputs", []):
+            if output.get("output_type") == "error":
+                output["traceback"] = [relative_paths(line) for line in output["traceback"]]
     _write_atomic(nb, path)
+
+
+#: The folder that holds the ``labkit`` package (the repository root of a checkout).
+PACKAGE_ROOT = Path(__file__).resolve().parent.parent
+
+
+def relative_paths(text: str, root: Path = PACKAGE_ROOT) -> str:
+    """``text`` with this machine's checkout path removed (``/home/me/labkit/labkit/x.py`` → ``labkit/x.py``).
+
+    Stored tracebacks then read the same on every machine and leak no one's home folder.
+    """
+    return text.replace(f"{root}{os.sep}", "")
 
 
 # --------------------------------------------------------------------------- sync check

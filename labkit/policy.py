@@ -46,6 +46,7 @@ class PolicyConfig:
     language_dim: int = 384
     hidden: int = 256
     keypoints: int = 0  # language queries over the aligned embedding (0: the paper's network, no keypoints)
+    keypoint_xy: bool = False  # x, y from the keypoints alone (the MLP adds only z); False: keypoints + MLP
     loss_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)  # pos, rot, release
 
     @property
@@ -61,10 +62,11 @@ DEFAULT_KEYPOINTS = 4
 
 #: The configurations of Table 2.
 CONFIGS: dict[str, PolicyConfig] = {
-    "ours": PolicyConfig("ours", embedding_dim=DEFAULT_EMBEDDING_DIM, frames=DEFAULT_FRAMES, keypoints=DEFAULT_KEYPOINTS),
+    "ours": PolicyConfig("ours", embedding_dim=DEFAULT_EMBEDDING_DIM, frames=DEFAULT_FRAMES,
+                         keypoints=DEFAULT_KEYPOINTS, keypoint_xy=True),
     "no_embedding": PolicyConfig("no_embedding", embedding_dim=0, frames=DEFAULT_FRAMES),
     "no_stacking": PolicyConfig("no_stacking", embedding_dim=DEFAULT_EMBEDDING_DIM, frames=1,
-                                keypoints=DEFAULT_KEYPOINTS),
+                                keypoints=DEFAULT_KEYPOINTS, keypoint_xy=True),
 }
 
 
@@ -168,15 +170,17 @@ class LanguageKeypoints(nn.Module):
         return torch.einsum("bki,bic->bkc", weights, centroids).flatten(1)
 
 
-def keypoint_terms(keypoints: torch.Tensor, ee_state: torch.Tensor) -> torch.Tensor:
+def keypoint_terms(keypoints: torch.Tensor, ee_state: torch.Tensor, offsets: bool = False) -> torch.Tensor:
     """Features a linear map turns into a position: keypoints and their squares, per cup state.
 
     The camera maps table points to pixels almost linearly, and the cup state says whether
     the target is the object (empty) or the container (holding); multiplying by it lets one
-    linear layer use the right keypoint for each.
+    linear layer use the right keypoint for each. ``offsets`` appends the cup state itself,
+    so the map has a constant per state (the grasp point is not the object's centre).
     """
     q = torch.cat([keypoints, keypoints * keypoints], dim=1)
-    return (q.unsqueeze(1) * ee_state.unsqueeze(2)).flatten(1)
+    terms = (q.unsqueeze(1) * ee_state.unsqueeze(2)).flatten(1)
+    return torch.cat([terms, ee_state], dim=1) if offsets else terms
 
 
 class Policy(nn.Module):
@@ -191,13 +195,16 @@ class Policy(nn.Module):
         trunk.fc = nn.Identity()
         self.trunk = trunk
         self.keypoints = None
+        if config.keypoint_xy and not config.keypoints:
+            raise ValueError("keypoint_xy reads x, y from the language keypoints: it needs keypoints > 0")
         if config.keypoints:
             if not config.embedding_dim:
                 raise ValueError("keypoints look for the named things in the aligned embedding: "
                                  "they need embedding_dim > 0")
             self.keypoints = LanguageKeypoints(config.language_dim, NUM_SEMANTIC_IDS, config.keypoints)
             # a direct linear path from the keypoints to the position, beside the MLP
-            self.keypoint_pos = nn.Linear(2 * 2 * 2 * len(VIEWS) * config.keypoints, 3)
+            terms = 2 * 2 * 2 * len(VIEWS) * config.keypoints + (2 if config.keypoint_xy else 0)
+            self.keypoint_pos = nn.Linear(terms, 3)
         features = 512 * len(VIEWS) + config.language_dim + 2 + 2 * len(VIEWS) * config.keypoints
         self.head = nn.Sequential(
             nn.Linear(features, config.hidden), nn.ReLU(),
@@ -239,14 +246,20 @@ class Policy(nn.Module):
         features = self.trunk(torch.cat([image for image, _ in views], dim=0))  # one trunk, both views in one pass
         language = batch["language"].to(features)
         parts = [features[:b], features[b:], language, batch["ee_state"].to(features)]
-        pos_extra = 0.0
+        from_keypoints = None
         if self.keypoints is not None:
             points = torch.cat([self.keypoints(masks, language) for _, masks in views], dim=1)
             parts.append(points.to(features))
             with torch.autocast(points.device.type, enabled=False):  # positions want full precision
-                pos_extra = self.keypoint_pos(keypoint_terms(points.float(), batch["ee_state"].float()))
+                terms = keypoint_terms(points.float(), batch["ee_state"].float(), offsets=self.config.keypoint_xy)
+                from_keypoints = self.keypoint_pos(terms)
         out = self.head(torch.cat(parts, dim=1))
-        return {"pos": out[:, :3].float() + pos_extra, "rot": out[:, 3:7], "release": out[:, 7]}
+        pos = out[:, :3].float()
+        if from_keypoints is not None:
+            if self.config.keypoint_xy:  # where on the table: the keypoints alone; how high: both
+                pos = pos * torch.tensor([0.0, 0.0, 1.0], device=pos.device)
+            pos = pos + from_keypoints
+        return {"pos": pos, "rot": out[:, 3:7], "release": out[:, 7]}
 
     # ------------------------------------------------------------------ acting
 

@@ -409,3 +409,27 @@ def test_stored_outputs_raise_only_where_expected(path: Path) -> None:
                     where = f"{folder.name}/{path.name} cell {index}"
                     assert output.ename in allowed, f"{where}: {output.ename}: {output.evalue}"
                     assert coursekit.RAISES_TAG in cell.metadata.get("tags", []), where
+                    leaked = [line for line in output.traceback if re.search(r"/\S*/labkit/\w+\.py", line)]
+                    assert leaked == [], f"{where}: a machine path in the stored traceback: {leaked[0][:120]}"
+
+
+def test_relative_paths_drops_the_checkout() -> None:
+    root = Path("/home/student/course")
+    line = f"File {root}/labkit/checks.py:59, in _call"
+    assert coursekit.relative_paths(line, root) == "File labkit/checks.py:59, in _call"
+    assert coursekit.relative_paths("File /elsewhere/x.py:1", root) == "File /elsewhere/x.py:1"
+
+
+def test_execute_notebook_stores_relative_tracebacks(tmp_path: Path) -> None:
+    """An error raised inside labkit is stored with labkit/… paths, not this machine's checkout."""
+    path = tmp_path / "raises.ipynb"
+    nbformat.write(new_notebook(cells=[new_code_cell("from labkit import checks\nchecks.check_success_interval(None)")]),
+                   path)
+    nb = nbformat.read(path, as_version=4)
+    nb.cells[0].metadata["tags"] = [coursekit.RAISES_TAG]
+    nbformat.write(nb, path)
+    coursekit.execute_notebook(path, timeout_s=60)
+    (output,) = nbformat.read(path, as_version=4).cells[0].outputs
+    traceback = "\n".join(output.traceback)
+    assert "labkit/checks.py" in traceback
+    assert str(coursekit.PACKAGE_ROOT) not in traceback

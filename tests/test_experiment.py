@@ -41,3 +41,19 @@ def test_tiny_run_writes_rows_resumes_and_ships(tmp_path):
     assert not (tmp_path / "ours.pt").exists()  # only the ours row ships a checkpoint
     text = format_table(stored)
     assert "no_stacking" in text and "82.5%" in text and set(TABLE2_ROWS) >= set(stored["rows"])
+
+
+def test_rows_of_another_config_are_retrained():
+    """A row is kept only for the config it was trained with; fields it predates count as defaults."""
+    import dataclasses
+
+    from labkit.experiment import same_config
+    from labkit.policy import get_config
+
+    config = get_config("no_embedding", image_size=(64, 128))
+    stored = json.loads(json.dumps(dataclasses.asdict(config)))
+    assert same_config(stored, config)
+    older = {k: v for k, v in stored.items() if k != "keypoint_xy"}  # written before the field existed
+    assert same_config(older, config)
+    assert not same_config(older, get_config("ours", image_size=(64, 128)))
+    assert not same_config({**stored, "hidden": 128}, config)

@@ -253,3 +253,22 @@ def test_keypoint_terms_pick_by_cup_state():
     assert empty.shape == holding.shape == (1, 8)
     assert torch.equal(empty[0, 4:], torch.zeros(4)) and torch.equal(holding[0, :4], torch.zeros(4))
     assert torch.allclose(empty[0, :4], torch.tensor([0.5, -0.5, 0.25, 0.25]))
+
+
+def test_keypoint_xy_reads_the_plane_from_the_keypoints_alone():
+    """With keypoint_xy, x and y are the keypoint path's; the MLP head adds to z only."""
+    config = get_config("ours", image_size=(32, 64), observation_size=(32, 64))
+    assert config.keypoint_xy
+    policy = Policy(config).eval()
+    batch = _batch(config)
+    with torch.no_grad():
+        before = policy(batch)["pos"]
+        policy.head[-1].bias[:3] += torch.tensor([0.3, -0.2, 0.1])  # shift what the head says about pos
+        after = policy(batch)["pos"]
+    assert torch.allclose(after[:, :2], before[:, :2])
+    assert torch.allclose(after[:, 2], before[:, 2] + 0.1, atol=1e-5)
+
+
+def test_keypoint_xy_needs_keypoints():
+    with pytest.raises(ValueError, match="keypoints > 0"):
+        Policy.from_config("no_embedding", keypoint_xy=True)
