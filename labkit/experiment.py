@@ -157,8 +157,13 @@ def same_config(stored: dict[str, Any], config) -> bool:
 
 
 def _keep_failures(rollouts, folder: Path, name: str) -> list[str]:
-    """Save the first few failed test rollouts (for the failure-case pictures); their file names."""
+    """Save the first few failed test rollouts (for the failure-case pictures); their file names.
+
+    The row's files from an earlier run are removed first, so the folder holds this run's only.
+    """
     folder.mkdir(parents=True, exist_ok=True)
+    for stale in folder.glob(f"{name}_seed*.npz"):
+        stale.unlink()
     kept = []
     for r in [r for r in rollouts if not r.success][:FAILURES_KEPT]:
         path = folder / f"{name}_seed{r.seed}.npz"
