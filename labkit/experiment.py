@@ -11,7 +11,6 @@ The file is written by the run only; notebook 07 and the README read it.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import platform
 import time
@@ -84,8 +83,8 @@ def run_table2(demos: str | Path = "data/demos", results: str | Path = "data/res
     ``checkpoint`` set, the tested ``ours`` policy is also written there in fp16 (the shipped one).
     """
     from labkit.demos import DemoDataset, collect_demos
-    from labkit.policy import CONFIGS, get_config, load_policy
-    from labkit.training import RECIPES, train
+    from labkit.policy import CONFIGS, load_policy
+    from labkit.training import RECIPES, train, trained_config
 
     unknown = [r for r in rows if r not in CONFIGS]
     if unknown:
@@ -104,8 +103,7 @@ def run_table2(demos: str | Path = "data/demos", results: str | Path = "data/res
         settings = {"recipe": recipe, "epochs": epochs, "eval_every": eval_every, "eval_episodes": eval_episodes,
                     "test_episodes": test_episodes, "test_seed": test_seed, "n_demos": n_demos, "seed": seed}
         done = table["rows"].get(name)
-        wanted = dataclasses.replace(get_config(name, image_size=RECIPES[recipe].image_size),
-                                     observation_size=tuple(dataset.image_size))
+        wanted = trained_config(name, RECIPES[recipe], dataset.image_size)
         if done and done.get("settings") == settings and same_config(done.get("config", {}), wanted):
             continue
         trained = train(name, dataset, epochs=epochs, eval_every=eval_every, eval_episodes=eval_episodes,
@@ -149,11 +147,12 @@ def run_table2(demos: str | Path = "data/demos", results: str | Path = "data/res
 
 def same_config(stored: dict[str, Any], config) -> bool:
     """Whether a row's stored config (JSON) is ``config``; fields it predates count as their defaults."""
-    from labkit.policy import PolicyConfig
+    from labkit.policy import config_from_dict
 
-    defaults = {f.name: f.default for f in dataclasses.fields(PolicyConfig) if f.default is not dataclasses.MISSING}
-    as_json = json.loads(json.dumps({**defaults, **stored}))
-    return as_json == json.loads(json.dumps(dataclasses.asdict(config)))
+    try:
+        return config_from_dict(stored) == config
+    except TypeError:  # a field this labkit does not know, or none at all
+        return False
 
 
 def _keep_failures(rollouts, folder: Path, name: str) -> list[str]:

@@ -84,6 +84,16 @@ def get_config(name: str, **overrides: Any) -> PolicyConfig:
     return dataclasses.replace(CONFIGS[name], **overrides)
 
 
+def config_from_dict(stored: dict[str, Any]) -> PolicyConfig:
+    """A config stored as JSON (checkpoints, results) back to a :class:`PolicyConfig`.
+
+    Lists become tuples again; fields the stored config predates take their defaults. An
+    unknown field raises ``TypeError``.
+    """
+    tuples = {"image_size", "observation_size", "loss_weights"}
+    return PolicyConfig(**{k: tuple(v) if k in tuples else v for k, v in stored.items()})
+
+
 _LOW = torch.tensor(WORKSPACE_M[:, 0], dtype=torch.float32)
 _SPAN = torch.tensor(WORKSPACE_M[:, 1] - WORKSPACE_M[:, 0], dtype=torch.float32)
 
@@ -202,7 +212,7 @@ class Policy(nn.Module):
                 raise ValueError("keypoints look for the named things in the aligned embedding: "
                                  "they need embedding_dim > 0")
             self.keypoints = LanguageKeypoints(config.language_dim, NUM_SEMANTIC_IDS, config.keypoints)
-            # a direct linear path from the keypoints to the position, beside the MLP
+            # a linear map from the keypoints to the position (with keypoint_xy, the only source of x, y)
             terms = 2 * 2 * 2 * len(VIEWS) * config.keypoints + (2 if config.keypoint_xy else 0)
             self.keypoint_pos = nn.Linear(terms, 3)
         features = 512 * len(VIEWS) + config.language_dim + 2 + 2 * len(VIEWS) * config.keypoints
@@ -333,12 +343,8 @@ def load_policy(path: str | Path, config: str | PolicyConfig | None = None) -> P
         raise CheckpointError(f"{path} is not a readable labkit checkpoint ({error.__class__.__name__})") from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path} is not a labkit checkpoint of format {CHECKPOINT_FORMAT}")
-    stored = dict(payload["config"])
-    stored["image_size"] = tuple(stored["image_size"])
-    stored["observation_size"] = tuple(stored.get("observation_size", (128, 256)))
-    stored["loss_weights"] = tuple(stored["loss_weights"])
     try:
-        saved = PolicyConfig(**stored)
+        saved = config_from_dict(payload["config"])
     except TypeError as error:
         raise CheckpointError(f"{path} was written by labkit {payload.get('labkit_version')} with a config this "
                               f"version ({labkit.__version__}) does not know: {error}") from None

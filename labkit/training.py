@@ -111,18 +111,24 @@ def _parameter_groups(policy: Policy, recipe: Recipe) -> list[dict[str, Any]]:
     regression that fits slowly at the ResNet's 5e-4. Trained alone on the 1000 demos for
     20 epochs, the two reach a median position error of 11 mm at 5e-4 and 5 mm at 1e-2.
     """
-    queries = []
+    fast = []
     if policy.keypoints is not None:
-        queries = [*policy.keypoints.parameters(), *policy.keypoint_pos.parameters()]
-    ids = {id(p) for p in queries}
+        fast = [*policy.keypoints.parameters(), *policy.keypoint_pos.parameters()]
+    ids = {id(p) for p in fast}
     groups = [{"params": [p for p in policy.parameters() if id(p) not in ids]}]
-    if queries:
-        groups.append({"params": queries, "lr": recipe.keypoint_lr})
+    if fast:
+        groups.append({"params": fast, "lr": recipe.keypoint_lr})
     return groups
 
 
 def _fingerprint(ds) -> dict[str, Any]:
     return {"settings": ds.meta.get("settings"), "episodes": ds.episodes}  # the settings hold the seed
+
+
+def trained_config(config: str | PolicyConfig, recipe: Recipe, observation_size: tuple[int, int]) -> PolicyConfig:
+    """The config ``train`` builds: a named one at the recipe's image size, and the data's observation size."""
+    base = config if isinstance(config, PolicyConfig) else get_config(config, image_size=recipe.image_size)
+    return dataclasses.replace(base, observation_size=tuple(observation_size))
 
 
 def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_every: int | None = None,
@@ -136,9 +142,8 @@ def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_e
     recipe = RECIPES[recipe] if isinstance(recipe, str) else recipe
     epochs = recipe.epochs if epochs is None else int(epochs)
     eval_every = recipe.eval_every if eval_every is None else int(eval_every)
-    base = config if isinstance(config, PolicyConfig) else get_config(config, image_size=recipe.image_size)
-    ds = _dataset(data, base.frames)
-    config = dataclasses.replace(base, observation_size=tuple(ds.image_size))
+    ds = _dataset(data, (config if isinstance(config, PolicyConfig) else get_config(config)).frames)
+    config = trained_config(config, recipe, ds.image_size)
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     use_bf16 = recipe.precision == "bf16" or (recipe.precision == "auto" and bf16_available(dev))
     torch.manual_seed(seed)
