@@ -57,9 +57,13 @@ WORKSPACE_M = np.array([[0.25, 0.75], [-0.5, 0.5], [0.0, 0.4]])
 PLACEMENT_ZONE_M = np.array([[0.33, 0.67], [-0.38, 0.38]])
 #: Gap kept between the footprints of two items at reset.
 PLACEMENT_GAP_M = 0.015
-#: Tries of the rejection sampler per item before the layout is declared impossible.
+#: Tries of the rejection sampler per item before that layout attempt is given up.
 PLACEMENT_TRY_BUDGET = 200
+#: Whole-layout restarts after the first attempt fails, before the grid fallback (a count, never a time).
+LAYOUT_RESTART_BUDGET = 8
 MAX_DISTRACTORS = 4
+#: The object to move and the container are in every scene, beside the distractors.
+TASK_ITEM_COUNT = 2
 
 PHYSICS_HZ = 240
 #: Joint speed of the straight-line joint-space motion of a move.
@@ -150,6 +154,63 @@ def placed_inside(obj_pos: np.ndarray, container_pos: np.ndarray, container_quat
     return rests_inside(local, container.inner_half_extent_m, container.floor_m)
 
 
+#: One item's place at reset: the item, its centre x, y (metres) and its yaw (radians).
+Placement = tuple[Item, float, float, float]
+
+
+def rejection_layout(items: list[Item], radii_m: list[float], rng: np.random.Generator) -> list[Placement] | None:
+    """One attempt of the rejection sampler, largest item first; None when an item finds no free spot.
+
+    Every stored dataset was built by this attempt alone: it must keep drawing from ``rng`` exactly
+    as it always has, so that each seed whose first attempt fits keeps its scene bit for bit.
+    """
+    order = sorted(range(len(items)), key=lambda k: -radii_m[k])
+    placed: list[Placement | None] = [None] * len(items)
+    for k in order:
+        for _ in range(PLACEMENT_TRY_BUDGET):
+            x, y = rng.uniform(PLACEMENT_ZONE_M[:, 0], PLACEMENT_ZONE_M[:, 1])
+            clear = all(
+                np.hypot(x - q[1], y - q[2]) >= radii_m[k] + radii_m[j] + PLACEMENT_GAP_M
+                for j, q in enumerate(placed) if q is not None
+            )
+            if clear:
+                placed[k] = (items[k], float(x), float(y), float(rng.uniform(-np.pi, np.pi)))
+                break
+        else:
+            return None
+    return placed  # type: ignore[return-value]
+
+
+def grid_slots_m(pitch_m: float) -> np.ndarray:
+    """Centres (x, y metres) of the densest grid over :data:`PLACEMENT_ZONE_M` with slots ``pitch_m`` apart or more.
+
+    Any items whose radii sum with :data:`PLACEMENT_GAP_M` to at most ``pitch_m`` fit on distinct slots: the
+    geometric guarantee behind the grid fallback and the check at construction.
+    """
+    axes = []
+    for low, high in PLACEMENT_ZONE_M:
+        count = int(np.floor((high - low) / pitch_m)) + 1
+        axes.append(np.linspace(low, high, count) if count > 1 else np.array([(low + high) / 2]))
+    xs, ys = np.meshgrid(*axes, indexing="ij")
+    return np.column_stack([xs.ravel(), ys.ravel()])
+
+
+def grid_pitch_m(largest_radius_m: float) -> float:
+    """Slot spacing at which two of the largest items, each on its own slot, keep :data:`PLACEMENT_GAP_M` apart."""
+    return 2 * largest_radius_m + PLACEMENT_GAP_M
+
+
+def grid_layout(items: list[Item], pitch_m: float, rng: np.random.Generator) -> list[Placement]:
+    """Items on distinct, randomly chosen grid slots with random yaws: the layout that always fits."""
+    slots = grid_slots_m(pitch_m)
+    if len(items) > len(slots):
+        raise ValueError(f"{len(items)} items do not fit on the {len(slots)} grid slots; "
+                         f"valid: at most {len(slots)} items")
+    chosen = rng.permutation(len(slots))[: len(items)]
+    return [(item, float(slots[s, 0]), float(slots[s, 1]), float(rng.uniform(-np.pi, np.pi)))
+            for item, s in zip(items, chosen)]
+
+
 def render_item(item: Item, size_px: int = 96) -> np.ndarray:
     """A close-up RGB portrait of one catalog item alone on the table (for galleries)."""
     lib = asset_library()
@@ -208,6 +269,9 @@ class PutInEnv(gym.Env):
         self.move_step_budget = int(move_step_budget)
         self.render_mode = render_mode
         self.assets: AssetLibrary = asset_library()
+        self._grid_pitch_m = grid_pitch_m(max(self.assets.shapes[shape].radius_m for _, shape in catalog.ITEMS))
+        self._check_fits(self.n_distractors)
+        self._layout_restarts = 0
 
         image = spaces.Box(0, 255, (height, width, 3), np.uint8)
         mask = spaces.Box(0, catalog.NUM_SEMANTIC_IDS - 1, (height, width), np.uint8)
@@ -325,6 +389,12 @@ class PutInEnv(gym.Env):
         return tuple(self._items)
 
     @property
+    def layout_restarts(self) -> int:
+        """Restarts the last reset's layout needed: 0 when the first attempt fit (nearly every seed),
+        ``LAYOUT_RESTART_BUDGET + 1`` when it fell back to the grid."""
+        return self._layout_restarts
+
+    @property
     def actions_taken(self) -> int:
         """Actions stepped since the last reset."""
         return self._action_count
@@ -380,6 +450,7 @@ class PutInEnv(gym.Env):
             distractors = [self._parse_item(name) for name in options["distractors"]]
             if len(distractors) > MAX_DISTRACTORS:
                 raise ValueError(f"at most {MAX_DISTRACTORS} distractors fit on the table, got {len(distractors)}")
+            self._check_fits(len(distractors))
             for item in distractors:
                 if item in taken:
                     raise ValueError(f"{' '.join(item)!r} is named twice: each item appears at most once in a scene")
@@ -399,30 +470,38 @@ class PutInEnv(gym.Env):
             f"unknown item {name!r}; an item is '<color> <shape>' from labkit.catalog.ITEMS, e.g. 'yellow bowl'"
         )
 
-    def _sample_layout(self, items: list[Item]) -> list[tuple[Item, float, float, float]]:
-        """Rejection-sample non-overlapping (x, y, yaw) for each item, largest first."""
-        rng = self.np_random
-        order = sorted(range(len(items)), key=lambda k: -self.assets.shapes[items[k][1]].radius_m)
-        placed: list[tuple[Item, float, float, float]] = [None] * len(items)  # type: ignore[list-item]
-        for k in order:
-            radius = self.assets.shapes[items[k][1]].radius_m
-            for _ in range(PLACEMENT_TRY_BUDGET):
-                x, y = rng.uniform(PLACEMENT_ZONE_M[:, 0], PLACEMENT_ZONE_M[:, 1])
-                clear = all(
-                    np.hypot(x - q[1], y - q[2]) >= radius + self.assets.shapes[q[0][1]].radius_m + PLACEMENT_GAP_M
-                    for q in placed if q is not None
-                )
-                if clear:
-                    placed[k] = (items[k], float(x), float(y), float(rng.uniform(-np.pi, np.pi)))
-                    break
-            else:
-                raise RuntimeError(
-                    f"could not place {len(items)} items without overlap in {PLACEMENT_TRY_BUDGET} tries each; "
-                    f"use fewer distractors"
-                )
-        return placed
+    def _check_fits(self, n_distractors: int) -> None:
+        """Refuse, before any scene is built, a distractor count whose scene might not fit on the table.
 
-    def _build_scene(self, layout: list[tuple[Item, float, float, float]]) -> None:
+        Fitting is proved, not hoped for: the grid of :func:`grid_slots_m` holds that many of the largest items.
+        """
+        capacity = len(grid_slots_m(self._grid_pitch_m))
+        if TASK_ITEM_COUNT + n_distractors > capacity:
+            raise ValueError(
+                f"scenes of {TASK_ITEM_COUNT + n_distractors} items ({n_distractors} distractors) might not fit: the "
+                f"placement zone surely holds {capacity} of the largest items, the object and container included; "
+                f"valid: 0 to {capacity - TASK_ITEM_COUNT} distractors"
+            )
+
+    def _sample_layout(self, items: list[Item]) -> list[Placement]:
+        """Non-overlapping (x, y, yaw) for each item, drawn from the episode's generator; always succeeds.
+
+        The first attempt is the original rejection sampler, so every seed that ever built a scene builds
+        the same one. When an item finds no free spot the whole layout restarts, continuing the same
+        generator (the scene still follows from the seed alone), at most :data:`LAYOUT_RESTART_BUDGET`
+        times; then the items take distinct slots of a grid that holds them for sure.
+        """
+        radii_m = [self.assets.shapes[shape].radius_m for _, shape in items]
+        rng = self.np_random
+        for restart in range(LAYOUT_RESTART_BUDGET + 1):
+            layout = rejection_layout(items, radii_m, rng)
+            if layout is not None:
+                self._layout_restarts = restart
+                return layout
+        self._layout_restarts = LAYOUT_RESTART_BUDGET + 1
+        return grid_layout(items, self._grid_pitch_m, rng)
+
+    def _build_scene(self, layout: list[Placement]) -> None:
         c = self._client
         p.resetSimulation(physicsClientId=c)
         p.setPhysicsEngineParameter(
