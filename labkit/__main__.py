@@ -19,15 +19,33 @@ def _image_size(text: str) -> tuple[int, int]:
     return h, w
 
 
+def _config_names() -> list[str]:
+    from labkit.policy import CONFIGS
+
+    return list(CONFIGS)
+
+
+def _recipe_names() -> list[str]:
+    from labkit.training import RECIPES
+
+    return list(RECIPES)
+
+
+def _table2_rows() -> tuple[str, ...]:
+    from labkit.experiment import TABLE2_ROWS
+
+    return TABLE2_ROWS
+
+
 def _bench(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="python -m labkit bench", description="Print speed figures.")
     parser.add_argument("what", choices=["env", "demos", "train"],
                         help="env: reset, step, render and episode times; demos: collection speed, 1 and 2 workers; "
-                             "train: samples/s of the paper and cpu recipes and their share of the matmul peak")
+                             "train: samples/s of the paper, cpu and fast recipes and their share of the matmul peak")
     parser.add_argument("--episodes", type=int, default=20, help="episodes (demos: kept per worker setting)")
     parser.add_argument("--image-size", type=_image_size, default=(128, 256), metavar="HxW")
     parser.add_argument("--distractors", type=int, default=1)
-    parser.add_argument("--config", default="ours", choices=["ours", "no_embedding", "no_stacking"])
+    parser.add_argument("--config", default="ours", choices=_config_names())
     args = parser.parse_args(argv)
     if args.what == "train":
         from labkit.bench import bench_train, print_train_bench
@@ -120,9 +138,10 @@ def _train(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="python -m labkit train",
                                      description="Behavioural cloning on collected demonstrations (resumes in --out).")
     parser.add_argument("--data", required=True, help="a folder written by `python -m labkit collect`")
-    parser.add_argument("--config", required=True, choices=["ours", "no_embedding", "no_stacking"])
+    parser.add_argument("--config", required=True, choices=_config_names())
     parser.add_argument("--out", required=True, help="run folder: last.pt, best.pt, history.json")
-    parser.add_argument("--recipe", default="cpu", choices=["cpu", "paper"])
+    parser.add_argument("--recipe", default="fast", choices=_recipe_names(),
+                        help="fast (default): minutes on a laptop; paper: §5.2 as published (a GPU job)")
     parser.add_argument("--epochs", type=int, help="default: the recipe's")
     parser.add_argument("--eval-every", type=int, help="epochs between validation rollouts (0: none)")
     parser.add_argument("--eval-episodes", type=int, default=40)
@@ -172,13 +191,15 @@ def _evaluate(argv: list[str]) -> int:
 def _experiment(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="python -m labkit experiment",
                                      description="Reproduce the paper's Table 2: collect (or reuse) 1000 demos, train "
-                                                 "and test every row, write data/results/table2.json.")
+                                                 "and test every row (the paper's network and labkit's keypoint "
+                                                 "rows), write data/results/table2.json.")
     parser.add_argument("what", choices=["table2"])
-    parser.add_argument("--recipe", default="cpu", choices=["cpu", "paper"])
+    parser.add_argument("--recipe", default="fast", choices=_recipe_names())
     parser.add_argument("--epochs", type=int, help="default: the recipe's")
     parser.add_argument("--eval-every", type=int, help="epochs between validation rollouts (default: the recipe's)")
-    parser.add_argument("--rows", default="ours,no_embedding,no_stacking", help="comma-separated (default: %(default)s)")
-    parser.add_argument("--demos", default="data/demos")
+    parser.add_argument("--rows", default=",".join(_table2_rows()), help="comma-separated (default: %(default)s)")
+    parser.add_argument("--demos", help="demonstration folder (default: data/demos_64x128 for the fast recipe, "
+                                        "data/demos at 128x256)")
     parser.add_argument("--results", default="data/results")
     parser.add_argument("--runs", default="runs/table2", help="training run folders (default: %(default)s)")
     parser.add_argument("--workers", type=int, default=2, help="collection processes (default: %(default)s)")

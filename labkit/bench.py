@@ -118,37 +118,47 @@ def _train_step(policy, optimizer, batch, bf16: bool) -> None:
     optimizer.step()
 
 
-def bench_train(config: str = "ours", recipes: tuple[str, ...] = ("paper", "cpu"), steps: int = 6) -> list[dict]:
+def _random_batch(config, batch_size: int, shrunk: bool) -> dict:
+    """A batch of the shapes training feeds: images already shrunk to the network's size (as
+    :meth:`labkit.DemoDataset.batch` gives them) or at the observation size."""
+    import torch
+
+    gen = torch.Generator().manual_seed(0)
+    b, n = batch_size, config.frames
+    h, w = config.image_size if shrunk else config.observation_size
+    rgb = torch.randint(0, 256, (b, n, h, w, 3), dtype=torch.uint8, generator=gen)
+    batch = {f"rgb_{v}": rgb.float() if shrunk else rgb for v in ("top", "front")}
+    batch.update({f"seg_{v}": torch.randint(0, 52, (b, n, h, w), dtype=torch.uint8, generator=gen)
+                  for v in ("top", "front")})
+    batch.update(ee_state=torch.eye(2)[torch.arange(b) % 2], language=torch.randn(b, config.language_dim, generator=gen),
+                 pos=torch.zeros(b, 3), rot=torch.zeros(b, 4), release=torch.zeros(b))
+    return batch
+
+
+def bench_train(config: str = "ours", recipes: tuple[str, ...] = ("paper", "cpu", "fast"), steps: int = 8) -> list[dict]:
     """Training samples/s of ``config`` under each recipe, and the share of the matmul peak it reaches.
 
-    Random inputs of the recipe's shapes (4 frames of both views at 128×256
-    observations), the recipe's batch size and precision; the first two steps
-    are warm-up. FLOPs per step come from torch's own counter.
+    Random inputs of the shapes training feeds (both views, the config's frames, images shrunk
+    once to the network's size as :meth:`labkit.DemoDataset.batch` does), the recipe's batch size,
+    precision and optimizer (fused Adam with the keypoints' own learning rate); the first two
+    steps are warm-up. FLOPs per step come from torch's own counter.
     """
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
     from labkit.policy import Policy, get_config
-    from labkit.training import RECIPES, bf16_available
+    from labkit.training import _adam_options, _parameter_groups, bf16_available, get_recipe
 
     rows = []
     peaks = {"float32": matmul_gflops(dtype="float32"), "bfloat16": matmul_gflops(dtype="bfloat16")}
     for name in recipes:
-        recipe = RECIPES[name]
-        cfg = get_config(config, image_size=recipe.image_size)
+        recipe = get_recipe(name)
+        cfg = get_config(config, image_size=recipe.image_size, observation_size=recipe.observation_size)
         policy = Policy(cfg)
-        optimizer = torch.optim.Adam(policy.parameters(), lr=recipe.lr)
-        b, n = recipe.batch_size, cfg.frames
-        h, w = cfg.observation_size
-        gen = torch.Generator().manual_seed(0)
-        batch = {f"rgb_{v}": torch.randint(0, 256, (b, n, h, w, 3), dtype=torch.uint8, generator=gen)
-                 for v in ("top", "front")}
-        batch.update({f"seg_{v}": torch.randint(0, 52, (b, n, h, w), dtype=torch.uint8, generator=gen)
-                      for v in ("top", "front")})
-        batch.update(ee_state=torch.zeros(b, 2), language=torch.zeros(b, cfg.language_dim), pos=torch.zeros(b, 3),
-                     rot=torch.zeros(b, 4), release=torch.zeros(b))
+        optimizer = torch.optim.Adam(_parameter_groups(policy, recipe), lr=recipe.lr,
+                                     **_adam_options(torch.device("cpu")))
+        batch = _random_batch(cfg, recipe.batch_size, shrunk=True)
         bf16 = recipe.precision == "bf16" or (recipe.precision == "auto" and bf16_available(torch.device("cpu")))
-
         with FlopCounterMode(display=False) as counter:
             _train_step(policy, optimizer, batch, bf16)
         flops = counter.get_total_flops()
@@ -159,8 +169,8 @@ def bench_train(config: str = "ours", recipes: tuple[str, ...] = ("paper", "cpu"
             times.append(time.perf_counter() - start)
         median = statistics.median(times[2:])
         peak = peaks["bfloat16" if bf16 else "float32"]
-        rows.append({"recipe": name, "image_size": cfg.image_size, "frames": n, "batch": b,
-                     "precision": "bf16 autocast" if bf16 else "fp32", "samples_per_s": b / median,
+        rows.append({"recipe": name, "image_size": cfg.image_size, "frames": cfg.frames, "batch": recipe.batch_size,
+                     "precision": "bf16 autocast" if bf16 else "fp32", "samples_per_s": recipe.batch_size / median,
                      "gflops": flops / median / 1e9, "peak_gflops": peak, "share_of_peak": flops / median / 1e9 / peak})
     return rows
 

@@ -23,14 +23,16 @@ import os
 from pathlib import Path
 from typing import Any
 
-#: Demonstrations the notebooks of stages 4–6 train on (a few seconds to collect).
-NOTEBOOK_DEMOS = 60
+#: Demonstrations the notebooks of stages 4–6 train on (about 20 s to collect with 2 workers).
+NOTEBOOK_DEMOS = 300
 #: Image size (H, W) the notebooks' demonstrations are rendered at; the network sees half of it.
 NOTEBOOK_OBSERVATION_SIZE = (64, 128)
 #: Workers the notebooks collect with (the kept data does not depend on it).
 NOTEBOOK_WORKERS = 2
-#: Rollouts a notebook judges a small policy on (a rough success rate, in seconds).
-NOTEBOOK_EVAL_EPISODES = 10
+#: Fresh episodes a notebook judges a policy it trained on (about 10 s per policy).
+NOTEBOOK_EVAL_EPISODES = 20
+#: The least gap in success rate notebooks 04 and 05 assert between a policy and its ablation.
+CLEAR_MARGIN = 0.5
 #: Characters of the settings hash in a cache folder's name.
 HASH_CHARS = 12
 
@@ -75,10 +77,10 @@ def cached_demos(n: int = NOTEBOOK_DEMOS, seed: int = 0, image_size: tuple[int, 
     Returns a :class:`labkit.DemoDataset` of ``data/cache/demos-<hash>/``; a second call (or
     another notebook) with the same settings only reads the files.
     """
-    from labkit.demos import collect_demos
+    from labkit.demos import collect_demos, collection_settings
 
-    settings = {"n": int(n), "seed": int(seed), "image_size": [int(s) for s in image_size],
-                "n_distractors": int(n_distractors)}
+    # everything a collection depends on, the oracle's waypoint settings included
+    settings = {"n": int(n), **collection_settings(seed, n_distractors, {"image_size": tuple(image_size)})}
     folder = cache_folder("demos", settings)
     return collect_demos(shown(folder), n, seed=seed, workers=workers, n_distractors=n_distractors,
                          image_size=tuple(image_size))
@@ -95,9 +97,9 @@ def cached_train(config, demos, recipe="notebook", epochs: int | None = None, se
     """
     from labkit.policy import PolicyConfig, get_config
     from labkit.progress import note
-    from labkit.training import RECIPES, train
+    from labkit.training import get_recipe, train
 
-    recipe = RECIPES[recipe] if isinstance(recipe, str) else recipe
+    recipe = get_recipe(recipe)
     epochs = recipe.epochs if epochs is None else int(epochs)
     eval_every = recipe.eval_every if eval_every is None else int(eval_every)
     settings = {

@@ -300,7 +300,7 @@ def check_waypoint(fn: Callable[[Any, int], tuple[np.ndarray, int]]) -> None:
                 guesses = {
                     "the grasp point itself": grasp, "below the grasp point": grasp - up,
                     "above the grasp point": grasp + up, "the drop point itself": drop,
-                    "above the drop point": drop + up, "pressed into the object": grasp - press,
+                    "above the drop point": drop + up, "below the table top": grasp - press,
                     "drop_point with its arguments swapped": swapped,
                     "above drop_point with its arguments swapped": swapped + up,
                 }
@@ -308,7 +308,8 @@ def check_waypoint(fn: Callable[[Any, int], tuple[np.ndarray, int]]) -> None:
                 what = f"it goes to {seen}" if seen else "it is none of the points the plan is made of"
                 rule = {
                     0: "the first action approaches from APPROACH_HEIGHT_M above the object's grasp point",
-                    1: "the second goes PRESS_DEPTH_M below the grasp point, so that the cup is sure to touch it",
+                    1: "the second goes PRESS_DEPTH_M below the grasp point, so that the cup is sure to touch it, "
+                       "but never below the table top (z = TABLE_TOP_Z_M)",
                     2: "the third carries the object to APPROACH_HEIGHT_M above where it will be dropped "
                        "(drop_point takes the container first, then the item the cup holds)",
                     3: "the fourth goes down to the drop point (drop_point(container, held))",
@@ -419,7 +420,7 @@ def check_failure_filter(fn: Callable[[list[dict], list[dict]], str | None]) -> 
 
 #: Physics steps per move of the arm in :func:`check_algorithm_1`: too few for the oracle to
 #: finish every move, so that some attempts fail (at 480, the default, none of them do).
-HURRIED_MOVE_STEPS = 95
+HURRIED_MOVE_STEPS = 90
 #: The smallest image the env renders; the check only compares the episodes.
 CHECK_IMAGE_SIZE = (16, 32)
 

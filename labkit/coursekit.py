@@ -132,6 +132,26 @@ def strip_solutions(source: str) -> str:
     return "\n".join(out)
 
 
+def solution_regions(source: str) -> list[tuple[str, str]]:
+    """``(hint, answer)`` of every solution region of a cell: the hint text ("" if none) and the code.
+
+    What :func:`strip_solutions` replaces, for the tests that read hints against their answers.
+    """
+    regions, lines, inside = [], [], False
+    for line in source.split("\n"):
+        marker = line.strip()
+        if marker == BEGIN_SOLUTION:
+            inside, lines = True, []
+        elif marker == END_SOLUTION and inside:
+            first = lines[0].strip() if lines else ""
+            hint = first[len(HINT_PREFIX):].strip() if first.startswith(HINT_PREFIX) else ""
+            regions.append((hint, "\n".join(lines[1:] if hint else lines)))
+            inside = False
+        elif inside:
+            lines.append(line)
+    return regions
+
+
 def _hint(region_lines: list[str]) -> str:
     """The hint of a solution region as a Python string literal."""
     first = region_lines[0].strip() if region_lines else ""
@@ -329,13 +349,13 @@ R = TypeVar("R")
 def exercise(student_fn: Callable[..., R], reference_fn: Callable[..., R]) -> Callable[..., R]:
     """Wrap a student's exercise function so the notebook runs whether or not it is answered.
 
-    The first call tries ``student_fn``. If it raises ``NotImplementedError``, one line is printed,
-    ``Exercise not answered yet (<hint>) — using labkit's reference <module.name>.``, and
-    ``reference_fn`` answers this call and every later one. Otherwise ``student_fn`` is used.
+    The first call tries ``student_fn``. If it raises ``NotImplementedError``, one line is printed
+    (it names neither the hint, which the check cell already showed, nor the reference function,
+    whose source would give the answer away), and ``reference_fn`` answers this call and every
+    later one. Otherwise ``student_fn`` is used.
     Any other exception from ``student_fn`` propagates: a wrong answer should be seen.
     """
     use_reference = False
-    reference_name = f"{reference_fn.__module__}.{reference_fn.__qualname__}"
 
     @functools.wraps(student_fn)
     def call(*args: Any, **kwargs: Any) -> R:
@@ -345,9 +365,7 @@ def exercise(student_fn: Callable[..., R], reference_fn: Callable[..., R]) -> Ca
                 return student_fn(*args, **kwargs)
             except NotImplementedError as error:
                 use_reference = True
-                hint = str(error).removeprefix("Exercise not answered yet:").strip()
-                shown = f" ({hint})" if hint else ""
-                print(f"Exercise not answered yet{shown} — using labkit's reference {reference_name}.")
+                print("Exercise not answered yet: the cells below use labkit's own version until you answer it.")
         return reference_fn(*args, **kwargs)
 
     return call

@@ -18,6 +18,7 @@ loses at most the episodes in flight. The on-disk format is described in ``data/
 from __future__ import annotations
 
 import collections
+import copy
 import json
 import multiprocessing
 import time
@@ -69,6 +70,8 @@ FAILED_FILE = "failed.json"
 QUICK_DEMOS = 20
 #: Attempts queued per worker ahead of the one being waited for (keeps both cores busy).
 QUEUE_PER_WORKER = 2
+#: Observations shrunk at a time by :meth:`DemoDataset.shrunk` (bounds its temporary memory).
+SHRINK_CHUNK = 500
 #: Env keyword arguments a dataset may be collected with (n_distractors is its own argument).
 ENV_SETTINGS = ("image_size", "action_budget", "move_step_budget")
 
@@ -80,7 +83,7 @@ class SettingsMismatchError(ValueError):
 # --------------------------------------------------------------------------- settings / meta
 
 
-def _settings(seed: int, n_distractors: int, env_kwargs: dict[str, Any]) -> dict[str, Any]:
+def collection_settings(seed: int, n_distractors: int, env_kwargs: dict[str, Any]) -> dict[str, Any]:
     """Everything that decides what attempt k produces; a resumed run must match all of it."""
     unknown = set(env_kwargs) - set(ENV_SETTINGS)
     if unknown:
@@ -312,7 +315,7 @@ def collect(path: str | Path, n: int, seed: int = 0, workers: int = 1, n_distrac
     if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
     folder = Path(path)
-    settings = _settings(seed, n_distractors, env_kwargs)
+    settings = collection_settings(seed, n_distractors, env_kwargs)
     folder.mkdir(parents=True, exist_ok=True)
     meta_path = folder / META_FILE
     if meta_path.exists():
@@ -464,6 +467,7 @@ class DemoDataset(Dataset):
             self.attempts[e], self.seeds[e] = arrays["attempt"], arrays["seed"]
         self.episodes = n_ep
         self.frame_index = self._frame_index(n_ep, self.frames)
+        self._shrunk: dict[tuple[int, int], dict[str, np.ndarray]] = {}
 
     @staticmethod
     def _frame_index(n_episodes: int, frames: int) -> np.ndarray:
@@ -481,18 +485,66 @@ class DemoDataset(Dataset):
             raise IndexError(f"transition {index} out of range for {len(self)} transitions")
         index = int(index) % len(self)
         episode, step = divmod(index, ACTIONS_PER_EPISODE)
-        ids = self.frame_index[index]
-        now = ids[-1]  # the newest stacked frame is the observation the action was taken in
-        item: dict[str, Any] = {name: torch.from_numpy(self.obs[name][ids]) for name in OBS_KEYS[:4]}
-        item["ee_state"] = torch.from_numpy(self.obs["ee_state"][now].copy())
-        item["pos"] = torch.from_numpy(self.actions["action_pos"][index].copy())
-        item["rot"] = torch.from_numpy(self.actions["action_rot"][index].copy())
-        item["release"] = torch.tensor([float(self.actions["action_release"][index])], dtype=torch.float32)
+        item: dict[str, Any] = {key: value[0] for key, value in self.batch(np.array([index])).items()}
+        item["release"] = item["release"].reshape(1)
         item["instruction"] = self.instructions[episode]
-        item["episode"] = torch.tensor(episode, dtype=torch.int64)
         item["step"] = torch.tensor(step, dtype=torch.int64)
         item["attempt"] = torch.tensor(int(self.attempts[episode]), dtype=torch.int64)
         return item
+
+    def batch(self, index: np.ndarray, image_size: tuple[int, int] | None = None) -> dict[str, torch.Tensor]:
+        """Transitions ``index`` (an integer array) as one batch, gathered with one fancy index per array.
+
+        What training consumes (``ds[i]`` is one row of it): ``rgb_*`` (B, frames, h, w, 3) and
+        ``seg_*`` (B, frames, h, w), uint8 at the data's size or, with ``image_size``, shrunk once to it
+        (:meth:`shrunk`: RGB float32 area averages, masks uint8); ``ee_state`` (B, 2) float32;
+        ``pos`` (B, 3) metres, ``rot`` (B, 4), ``release`` (B,) float32; ``episode`` (B,) int64.
+        """
+        index = np.asarray(index, dtype=np.int64)
+        frames = self.frame_index[index]  # (B, n) observation ids, the last one the action was taken in
+        images = self.obs if image_size is None else self.shrunk(image_size)
+        batch = {key: torch.from_numpy(images[key][frames]) for key in OBS_KEYS[:4]}
+        batch["ee_state"] = torch.from_numpy(self.obs["ee_state"][frames[:, -1]])
+        batch["pos"] = torch.from_numpy(self.actions["action_pos"][index])
+        batch["rot"] = torch.from_numpy(self.actions["action_rot"][index])
+        batch["release"] = torch.from_numpy(self.actions["action_release"][index].astype(np.float32))
+        batch["episode"] = torch.from_numpy(index // ACTIONS_PER_EPISODE)
+        return batch
+
+    def shrunk(self, image_size: tuple[int, int]) -> dict[str, np.ndarray]:
+        """Every observation shrunk to ``image_size`` as a policy shrinks it (computed once, then kept).
+
+        RGB becomes float32 area averages and masks keep their centre pixels
+        (:func:`labkit.policy.shrink`), so a batch of them is exactly what the network makes of the
+        full-size images, without redoing it at every step.
+        """
+        size = tuple(int(s) for s in image_size)
+        if size == self.image_size:
+            return self.obs
+        if size not in self._shrunk:
+            from labkit.policy import shrink
+
+            out = {}
+            for key in OBS_KEYS[:4]:
+                parts = []
+                for first in range(0, len(self.obs[key]), SHRINK_CHUNK):  # bounded temporary memory
+                    images = torch.from_numpy(self.obs[key][first:first + SHRINK_CHUNK])
+                    if key.startswith("rgb"):
+                        parts.append(shrink(images.movedim(-1, 1).float(), size, masks=False).movedim(1, -1))
+                    else:
+                        parts.append(shrink(images.unsqueeze(1), size, masks=True)[:, 0])
+                out[key] = torch.cat(parts).contiguous().numpy()
+            self._shrunk[size] = out
+        return self._shrunk[size]
+
+    def with_frames(self, frames: int) -> "DemoDataset":
+        """The same data stacking ``frames`` observations (shares the arrays; nothing is read again)."""
+        if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:
+            raise ValueError(f"frames (observations stacked per item) must be a positive integer, got {frames!r}")
+        other = copy.copy(self)
+        other.frames = int(frames)
+        other.frame_index = self._frame_index(self.episodes, other.frames)
+        return other
 
     @property
     def nbytes(self) -> int:

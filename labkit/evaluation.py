@@ -123,6 +123,33 @@ def evaluate(policy, episodes: int = 40, seed: int = 0, n_distractors: int = 1,
     return out
 
 
+def target_errors(policy, episodes: int = 20, seed: int = VALIDATION_SEED, n_distractors: int = 1,
+                  steps: int = 4) -> np.ndarray:
+    """How far each of a policy's first ``steps`` moves lands from where the oracle would go, (episodes, steps) mm.
+
+    At every step the oracle's noiseless waypoint (:func:`labkit.oracle.waypoint`) is read in the
+    state the *policy* reached, and the distance is measured on the table (x, y). NaN after an
+    episode ended. The notebooks use it to show *which* move goes wrong.
+    """
+    from labkit.oracle import waypoint
+
+    env = PutInEnv(n_distractors=n_distractors, image_size=policy_observation_size(policy))
+    errors = np.full((episodes, steps), np.nan)
+    for e in range(episodes):
+        obs, info = env.reset(seed=seed + e)
+        history = [obs]
+        for t in range(steps):
+            target, _ = waypoint(env, t)
+            action = policy.act(history, info["instruction"])
+            errors[e, t] = 1000.0 * float(np.linalg.norm(np.asarray(action["pos"][:2]) - target[:2]))
+            obs, _, terminated, truncated, info = env.step(action)
+            history.append(obs)
+            if terminated or truncated:
+                break
+    env.close()
+    return errors
+
+
 def policy_observation_size(policy) -> tuple[int, int]:
     """The image size a policy's observations are rendered at (its training data's)."""
     return tuple(policy.config.observation_size)

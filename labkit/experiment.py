@@ -22,12 +22,13 @@ import torch
 from labkit.atomic import write_text
 from labkit.evaluation import VALIDATION_SEED, evaluate
 
-#: The rows of Table 2, in the paper's order.
-TABLE2_ROWS = ("ours", "no_embedding", "no_stacking")
+#: The rows of Table 2: the paper's network and its two ablations, then labkit's keypoint rows.
+TABLE2_ROWS = ("paper", "no_embedding", "paper_no_stacking", "ours", "no_stacking")
 #: Base seed of the held-out test episodes (validation uses VALIDATION_SEED, demos their own seeds).
 TEST_SEED = 2_000_000
-#: The paper's Table 2 (RTX 2080 Ti, 450 epochs, 128x256, ~8 hours per row): best validation success.
-PAPER_TABLE2 = {"ours": 0.85, "no_embedding": 0.03, "no_stacking": 0.825}
+#: The paper's Table 2 (RTX 2080 Ti, 450 epochs, 128x256, ~8 hours per row): best validation success, by
+#: the labkit row that is the same network. labkit's keypoint rows have no counterpart in the paper.
+PAPER_TABLE2 = {"paper": 0.85, "no_embedding": 0.03, "paper_no_stacking": 0.825}
 #: The paper's note on `ours`: about 70 % on average after epoch 200.
 PAPER_OURS_AVERAGE = 0.70
 PAPER_HARDWARE = "NVIDIA RTX 2080 Ti, 450 epochs per row (about 8 hours)"
@@ -56,8 +57,16 @@ def device_name(device: torch.device) -> str:
 
 
 def results_path(results: str | Path, recipe: str) -> Path:
-    """``table2.json`` for the cpu recipe, ``table2_<recipe>.json`` for another (e.g. the GPU paper run)."""
-    return Path(results) / ("table2.json" if recipe == "cpu" else f"table2_{recipe}.json")
+    """``table2.json`` for the default recipe, ``table2_<recipe>.json`` for another (e.g. the GPU paper run)."""
+    from labkit.training import DEFAULT_RECIPE
+
+    return Path(results) / ("table2.json" if recipe == DEFAULT_RECIPE else f"table2_{recipe}.json")
+
+
+def demos_path(data: str | Path, observation_size: tuple[int, int]) -> Path:
+    """Where the experiment keeps its 1000 demonstrations: ``data/demos`` at 128x256, else ``data/demos_HxW``."""
+    h, w = observation_size
+    return Path(data) / ("demos" if (h, w) == (128, 256) else f"demos_{h}x{w}")
 
 
 def load_table(path: str | Path) -> dict[str, Any]:
@@ -71,78 +80,92 @@ def load_table(path: str | Path) -> dict[str, Any]:
     return table
 
 
-def run_table2(demos: str | Path = "data/demos", results: str | Path = "data/results",
-               runs: str | Path = "runs/table2", recipe: str = "cpu", epochs: int | None = None,
+def run_table2(demos: str | Path | None = None, results: str | Path = "data/results",
+               runs: str | Path = "runs/table2", recipe: str | None = None, epochs: int | None = None,
                eval_every: int | None = None, eval_episodes: int = 40, test_episodes: int = 100,
                test_seed: int = TEST_SEED, n_demos: int = 1000, workers: int = 2, seed: int = 0,
                rows: tuple[str, ...] = TABLE2_ROWS, device: str | None = None,
                checkpoint: str | Path | None = "data/checkpoints/ours.pt") -> dict[str, Any]:
-    """Collect, train, validate and test every row of Table 2; returns the results table.
+    """Collect, train, validate and test every row of Table 2 with one recipe; returns the results table.
 
-    Rows already in the results file with the same settings are kept, not retrained. With
-    ``checkpoint`` set, the tested ``ours`` policy is also written there in fp16 (the shipped one).
+    ``demos``: the demonstration folder (default: :func:`demos_path` of ``data/`` at the recipe's
+    observation size). Rows already in the results file with the same settings are kept, not
+    retrained. With ``checkpoint`` set, the tested ``ours`` policy of the default recipe is also
+    written there in fp16 (the shipped one).
     """
     from labkit.demos import DemoDataset, collect_demos
-    from labkit.policy import CONFIGS, load_policy
-    from labkit.training import RECIPES, train, trained_config
+    from labkit.policy import CONFIGS
+    from labkit.training import DEFAULT_RECIPE, get_recipe, trained_config
 
+    recipe = recipe or DEFAULT_RECIPE
     unknown = [r for r in rows if r not in CONFIGS]
     if unknown:
         raise ValueError(f"unknown Table 2 row(s) {unknown}; valid: {', '.join(CONFIGS)}")
-    if recipe not in RECIPES:
-        raise ValueError(f"unknown recipe {recipe!r}; valid: {', '.join(RECIPES)}")
+    chosen = get_recipe(recipe)
+    demos = demos_path("data", chosen.observation_size) if demos is None else Path(demos)
     out_file = results_path(results, recipe)
-    collect_demos(demos, n_demos, seed=seed, workers=workers)
+    collect_demos(demos, n_demos, seed=seed, workers=workers, image_size=chosen.observation_size)
     dataset = DemoDataset(demos)
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    table: dict[str, Any] = {"format": RESULTS_FORMAT, "recipe": recipe, "rows": {}}
-    if out_file.exists():
-        table = load_table(out_file)
+    table = load_table(out_file) if out_file.exists() else {"format": RESULTS_FORMAT, "recipe": recipe, "rows": {}}
+    settings = {"recipe": recipe, "epochs": epochs, "eval_every": eval_every, "eval_episodes": eval_episodes,
+                "test_episodes": test_episodes, "test_seed": test_seed, "n_demos": n_demos, "seed": seed}
     for name in rows:
-        run_dir = Path(runs) / (name if recipe == "cpu" else f"{name}_{recipe}")
-        settings = {"recipe": recipe, "epochs": epochs, "eval_every": eval_every, "eval_episodes": eval_episodes,
-                    "test_episodes": test_episodes, "test_seed": test_seed, "n_demos": n_demos, "seed": seed}
         done = table["rows"].get(name)
-        wanted = trained_config(name, RECIPES[recipe], dataset.image_size)
+        wanted = trained_config(name, chosen, dataset.image_size)
         if done and done.get("settings") == settings and same_config(done.get("config", {}), wanted):
             continue
-        trained = train(name, dataset, epochs=epochs, eval_every=eval_every, eval_episodes=eval_episodes,
-                        seed=seed, out=run_dir, recipe=recipe, device=str(dev))
-        selected = run_dir / "best.pt"
-        policy = load_policy(selected if selected.exists() else run_dir / "last.pt")
-        started = time.perf_counter()
-        test = evaluate(policy, episodes=test_episodes, seed=test_seed, exclude_seeds={int(s) for s in dataset.seeds})
-        test_s = time.perf_counter() - started
-        failures = _keep_failures(test["rollouts"], Path(results) / "failures", name)
-        history = trained.history
-        validation = [{"epoch": h["epoch"], "success_rate": h["success_rate"]} for h in history if "success_rate" in h]
-        table["rows"][name] = {
-            "config": json.loads(json.dumps(policy.config.__dict__)),
-            "settings": settings,
-            "success_best": trained.best_success,  # best validation success (what the paper's Table 2 reports)
-            "success_final": test["success_rate"],  # the selected checkpoint on the held-out test episodes
-            "test_successes": test["successes"],
-            "test_episodes": test_episodes,
-            "test_seeds": [test["seeds"][0], test["seeds"][-1]],
-            "eval_episodes": eval_episodes,
-            "validation_seed": VALIDATION_SEED,
-            "selected_epoch": max(validation, key=lambda v: v["success_rate"])["epoch"] if validation else None,
-            "epochs": history[-1]["epoch"] if history else 0,
-            "success_history": validation,
-            "loss_history": [{"epoch": h["epoch"], "loss": h["loss"]} for h in history],
-            # compute time of the run (train + validation, summed over its epochs, resumed or not) and the test
-            "wall_s": round(sum(h.get("train_s", 0.0) + h.get("eval_s", 0.0) for h in history) + test_s, 1),
-            "device": device_name(dev),
-            "demo_seed": seed,
-            "failures": failures,
-        }
+        row, policy = _row(name, dataset, settings, Path(runs) / (name if recipe == DEFAULT_RECIPE else f"{name}_{recipe}"),
+                           Path(results), dev)
         if out_file.exists():  # another process may have finished other rows meanwhile: keep them
-            table["rows"] = {**load_table(out_file)["rows"], name: table["rows"][name]}
+            table["rows"] = load_table(out_file)["rows"]
+        table["rows"][name] = row
         write_text(out_file, json.dumps(table, indent=1) + "\n")
-        if checkpoint is not None and name == "ours" and recipe == "cpu":
-            policy.save(checkpoint, half=True, extra={"test": {k: table["rows"][name][k] for k in
+        if checkpoint is not None and name == "ours" and recipe == DEFAULT_RECIPE:
+            policy.save(checkpoint, half=True, extra={"test": {k: row[k] for k in
                                                                ("success_final", "test_episodes", "test_seeds")}})
     return table
+
+
+def _row(name: str, dataset, settings: dict[str, Any], run_dir: Path, results: Path, dev: torch.device):
+    """Train, validate and test one configuration; its results row (JSON) and the tested policy."""
+    from labkit.policy import PAPER_CONFIGS, load_policy
+    from labkit.training import train
+
+    trained = train(name, dataset, epochs=settings["epochs"], eval_every=settings["eval_every"],
+                    eval_episodes=settings["eval_episodes"], seed=settings["seed"], out=run_dir,
+                    recipe=settings["recipe"], device=str(dev))
+    selected = run_dir / "best.pt"
+    policy = load_policy(selected if selected.exists() else run_dir / "last.pt")
+    started = time.perf_counter()
+    test = evaluate(policy, episodes=settings["test_episodes"], seed=settings["test_seed"],
+                    exclude_seeds={int(s) for s in dataset.seeds})
+    test_s = time.perf_counter() - started
+    history = trained.history
+    validation = [{"epoch": h["epoch"], "success_rate": h["success_rate"]} for h in history if "success_rate" in h]
+    row = {
+        "config": json.loads(json.dumps(policy.config.__dict__)),
+        "network": "paper" if name in PAPER_CONFIGS else "keypoints",
+        "settings": settings,
+        "success_best": trained.best_success,  # best validation success (what the paper's Table 2 reports)
+        "success_final": test["success_rate"],  # the selected checkpoint on the held-out test episodes
+        "test_successes": test["successes"],
+        "test_episodes": settings["test_episodes"],
+        "test_seeds": [test["seeds"][0], test["seeds"][-1]],
+        "eval_episodes": settings["eval_episodes"],
+        "validation_seed": VALIDATION_SEED,
+        "selected_epoch": max(validation, key=lambda v: v["success_rate"])["epoch"] if validation else None,
+        "epochs": history[-1]["epoch"] if history else 0,
+        "success_history": validation,
+        "loss_history": [{"epoch": h["epoch"], "loss": h["loss"]} for h in history],
+        # compute time of the run (train + validation, summed over its epochs, resumed or not) and the test
+        "train_s": round(sum(h.get("train_s", 0.0) for h in history), 1),
+        "wall_s": round(sum(h.get("train_s", 0.0) + h.get("eval_s", 0.0) for h in history) + test_s, 1),
+        "device": device_name(dev),
+        "demo_seed": settings["seed"],
+        "failures": _keep_failures(test["rollouts"], results / "failures", name),
+    }
+    return row, policy
 
 
 def same_config(stored: dict[str, Any], config) -> bool:
@@ -172,25 +195,33 @@ def _keep_failures(rollouts, folder: Path, name: str) -> list[str]:
 
 
 def table_rows(table: dict[str, Any]) -> list[dict[str, Any]]:
-    """Table 2 as printable rows: ours next to the paper, per configuration."""
+    """Table 2 as printable rows, the paper's network first, each beside the paper's number where it has one."""
+    from labkit.evaluation import success_interval
+
     out = []
     for name in TABLE2_ROWS:
         row = table["rows"].get(name)
         if row is None:
             continue
-        out.append({"config": name, "paper_best": PAPER_TABLE2[name], "success_best": row["success_best"],
+        low, high = success_interval(row["test_successes"], row["test_episodes"])
+        out.append({"config": name, "network": row.get("network", "paper" if name in PAPER_TABLE2 else "keypoints"),
+                    "paper_best": PAPER_TABLE2.get(name), "success_best": row["success_best"],
                     "success_final": row["success_final"], "test": f"{row['test_successes']}/{row['test_episodes']}",
-                    "epochs": row["epochs"], "wall_min": round(row["wall_s"] / 60.0, 1), "device": row["device"]})
+                    "interval": (low, high), "epochs": row["epochs"], "wall_min": round(row["wall_s"] / 60.0, 1),
+                    "device": row["device"]})
     return out
 
 
 def format_table(table: dict[str, Any]) -> str:
     """Table 2 as Markdown (what the README and notebook 07 show)."""
-    lines = ["| configuration | paper (best validation) | ours: best validation (40 ep.) | ours: held-out test | "
-             "epochs | compute | device |", "|---|---|---|---|---|---|---|"]
+    lines = ["| configuration | network | paper: best validation | labkit: best validation | labkit: held-out test "
+             "(95 % interval) | epochs | compute |", "|---|---|---|---|---|---|---|"]
     for r in table_rows(table):
-        lines.append(f"| {r['config']} | {r['paper_best']:.1%} | {r['success_best']:.1%} | "
-                     f"{r['success_final']:.0%} ({r['test']}) | {r['epochs']} | {r['wall_min']} min | {r['device']} |")
+        paper = "—" if r["paper_best"] is None else f"{r['paper_best']:.1%}"
+        low, high = r["interval"]
+        lines.append(f"| {r['config']} | {r['network']} | {paper} | {r['success_best']:.1%} | "
+                     f"{r['success_final']:.0%} ({r['test']}; {low:.0%}–{high:.0%}) | {r['epochs']} | "
+                     f"{r['wall_min']} min |")
     return "\n".join(lines)
 
 
@@ -209,6 +240,11 @@ def failure_kind(rollout) -> str:
     if rollout.failure:
         return f"held the named object, then: {rollout.failure}"
     return "held the named object but did not leave it in the container"
+
+
+def explain_rollout(policy, rollout) -> list[dict[str, Any]]:
+    """:meth:`labkit.Policy.explain` at every action of a rollout, for :func:`labkit.viz.explained_rollout`."""
+    return [policy.explain(rollout.observations[:t + 1], rollout.instruction) for t in range(len(rollout.actions))]
 
 
 def load_failures(table: dict[str, Any], results: str | Path, row: str) -> list:

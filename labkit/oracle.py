@@ -5,7 +5,8 @@ simulator, then emits exactly the action type the learned policy will emit.
 Four actions make an episode (five observations):
 
 1. above the object's grasp point,
-2. down onto it (the cup grips on contact and the move stops there),
+2. down onto it, aiming below its top but not into the table (the cup grips on contact and the
+   move stops there),
 3. above the container,
 4. down into the container, releasing.
 
@@ -24,8 +25,12 @@ from labkit.env import PutInEnv
 
 #: Height above the grasp and drop points of the approach waypoints.
 APPROACH_HEIGHT_M = 0.1
-#: How far below the grasp point the descent aims (contact stops it earlier).
-PRESS_DEPTH_M = 0.015
+#: How far below the grasp point the descent aims, never below the table top (contact stops it
+#: earlier). 40 mm, not a few: a learned policy that aims a little too high still touches the object
+#: (session 4: too-high descents were 3 of 7 failures of a notebook-scale policy at 15 mm).
+PRESS_DEPTH_M = 0.04
+#: The table top: no target is below it (the workspace's lowest z).
+TABLE_TOP_Z_M = 0.0
 #: Standard deviation of the noise on waypoint x and y, and on z.
 XY_NOISE_M = 0.003
 Z_NOISE_M = 0.003
@@ -71,7 +76,7 @@ class Oracle:
         target, release = waypoint(env, step)
         target = self._noisy(target)
         if step == 1:
-            target[2] = max(target[2], 0.0)
+            target[2] = max(target[2], TABLE_TOP_Z_M)
         low, high = env.action_space["pos"].low, env.action_space["pos"].high
         return {
             "pos": np.clip(target, low, high).astype(np.float32),
@@ -95,7 +100,9 @@ def waypoint(env: PutInEnv, step: int) -> tuple[np.ndarray, int]:
     if step == 0:
         return env.grasp_point(pick) + up, 0
     if step == 1:
-        return env.grasp_point(pick) - [0.0, 0.0, PRESS_DEPTH_M], 0
+        press = env.grasp_point(pick) - [0.0, 0.0, PRESS_DEPTH_M]
+        press[2] = max(press[2], TABLE_TOP_Z_M)  # never into the table
+        return press, 0
     if step == 2:
         return env.drop_point(place, pick) + up, 0
     return env.drop_point(place, pick), 1

@@ -14,6 +14,7 @@ back into metres.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -47,6 +48,7 @@ class PolicyConfig:
     hidden: int = 256
     keypoints: int = 0  # language queries over the aligned embedding (0: the paper's network, no keypoints)
     keypoint_xy: bool = False  # x, y from the keypoints alone (the MLP adds only z); False: keypoints + MLP
+    keypoint_scoring: str = "linear"  # "linear": a query scores ids from v_y; "names": v_y against the items' names
     loss_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)  # pos, rot, release
 
     @property
@@ -59,15 +61,23 @@ class PolicyConfig:
 FIRST_ITEM_ID = ROBOT_ID + 1
 #: Language keypoints per view in labkit's configurations (see :class:`LanguageKeypoints`).
 DEFAULT_KEYPOINTS = 4
+#: Initial sharpness τ of :class:`NameItemScores`: cosines of look-alike names differ by a few hundredths.
+NAME_SCORE_SCALE = 30.0
 
-#: The configurations of Table 2.
+#: The configurations of Table 2. The paper's network (its three rows) and labkit's, which adds the
+#: language keypoints: they find the named items in the masks and give the action's x, y.
 CONFIGS: dict[str, PolicyConfig] = {
     "ours": PolicyConfig("ours", embedding_dim=DEFAULT_EMBEDDING_DIM, frames=DEFAULT_FRAMES,
-                         keypoints=DEFAULT_KEYPOINTS, keypoint_xy=True),
+                         keypoints=DEFAULT_KEYPOINTS, keypoint_xy=True, keypoint_scoring="names"),
     "no_embedding": PolicyConfig("no_embedding", embedding_dim=0, frames=DEFAULT_FRAMES),
     "no_stacking": PolicyConfig("no_stacking", embedding_dim=DEFAULT_EMBEDDING_DIM, frames=1,
-                                keypoints=DEFAULT_KEYPOINTS, keypoint_xy=True),
+                                keypoints=DEFAULT_KEYPOINTS, keypoint_xy=True, keypoint_scoring="names"),
+    "paper": PolicyConfig("paper", embedding_dim=DEFAULT_EMBEDDING_DIM, frames=DEFAULT_FRAMES),
+    "paper_no_stacking": PolicyConfig("paper_no_stacking", embedding_dim=DEFAULT_EMBEDDING_DIM, frames=1),
 }
+#: Which configurations are the paper's network (no keypoints) and which are labkit's.
+PAPER_CONFIGS = ("paper", "no_embedding", "paper_no_stacking")
+KEYPOINT_CONFIGS = ("ours", "no_stacking")
 
 
 def get_config(name: str, **overrides: Any) -> PolicyConfig:
@@ -124,7 +134,7 @@ def bc_loss(pred: dict[str, torch.Tensor], target: dict[str, torch.Tensor],
     return w_pos * terms["pos"] + w_rot * terms["rot"] + w_release * terms["release"], terms
 
 
-def _resize(images: torch.Tensor, size: tuple[int, int], masks: bool) -> torch.Tensor:
+def shrink(images: torch.Tensor, size: tuple[int, int], masks: bool) -> torch.Tensor:
     """Resize (N, C, H, W) by an integer factor: area average for RGB, centre sample for masks."""
     h, w = images.shape[-2:]
     if (h, w) == tuple(size):
@@ -153,30 +163,83 @@ def item_centroids(masks: torch.Tensor, num_ids: int) -> tuple[torch.Tensor, tor
     return centroids, counts
 
 
-class LanguageKeypoints(nn.Module):
-    """Where the instruction's things are in a view: K keypoints, each an item the instruction picks out.
-
-    Query k reads the instruction vector l and scores every semantic id, s_k = W_k·l;
-    a softmax over the items present in the masks gives weights a_k, and keypoint k
-    is Σ_id a_k(id)·c(id), the weighted centroid of those items (:func:`item_centroids`,
-    pooled over the stacked frames, so an item the arm hides in the newest frame is
-    still found). A query that learns to pick "the cyan star" returns the star's
-    centre. Not in the paper: labkit's addition (see the README), built on the
-    paper's inputs (the masks the aligned embedding reads).
-    """
+class LinearItemScores(nn.Module):
+    """s_k = W_k·v_y: each query learns from scratch which semantic ids an instruction names (labkit 0.3)."""
 
     def __init__(self, language_dim: int, num_ids: int, queries: int) -> None:
         super().__init__()
         self.queries, self.num_ids = queries, num_ids
         self.query = nn.Linear(language_dim, queries * num_ids)
 
-    def forward(self, masks: torch.Tensor, language: torch.Tensor) -> torch.Tensor:
-        """(B, n, h, w) masks and (B, L) instruction vectors → (B, 2·K): (u, v) per query."""
+    def forward(self, language: torch.Tensor) -> torch.Tensor:
+        """(B, L) instruction vectors → (B, K, ids) scores."""
+        return self.query(language).float().reshape(language.shape[0], self.queries, self.num_ids)
+
+
+class NameItemScores(nn.Module):
+    """s_k(id) = τ_k · cos(P_k v_y, e_id) + b_k[role(id)]: the instruction read against every item's name.
+
+    e_id is the frozen language model's own vector of the item's name ("the cyan star"), so an
+    untrained query already scores the items an instruction names highest; P_k starts as the
+    identity and learns which differences matter (red star or blue star), τ_k (learned as a log)
+    how sharply to choose, and b_k whether query k looks for objects or containers.
+    """
+
+    def __init__(self, item_vectors: torch.Tensor, queries: int) -> None:
+        super().__init__()
+        from labkit.catalog import ITEMS, is_container
+
+        num_ids, dim = item_vectors.shape
+        self.queries, self.num_ids = queries, num_ids
+        self.register_buffer("item_vectors", F.normalize(item_vectors.float(), dim=-1))  # e_id, (ids, L)
+        self.project = nn.Parameter(torch.eye(dim).repeat(queries, 1, 1))  # P_k, (K, L, L)
+        self.log_scale = nn.Parameter(torch.full((queries,), math.log(NAME_SCORE_SCALE)))  # log τ_k
+        self.role_bias = nn.Parameter(torch.zeros(queries, 2))  # b_k: (object, container)
+        roles = [0] * FIRST_ITEM_ID + [int(is_container(item)) for item in ITEMS]
+        self.register_buffer("role", torch.tensor(roles), persistent=False)
+
+    def forward(self, language: torch.Tensor) -> torch.Tensor:
+        """(B, L) instruction vectors → (B, K, ids) scores."""
+        projected = torch.einsum("kij,bj->bki", self.project.float(), language.float())  # P_k v_y, (B, K, L)
+        cos = F.normalize(projected, dim=-1) @ self.item_vectors.T  # (B, K, ids)
+        return self.log_scale.exp()[None, :, None] * cos + self.role_bias[:, self.role][None]
+
+
+def item_names(num_ids: int = NUM_SEMANTIC_IDS) -> list[str]:
+    """What :class:`NameItemScores` reads for each semantic id: "the cyan star", "the pink pan", …"""
+    from labkit.catalog import item_name
+
+    return [f"the {item_name(i)}" for i in range(num_ids)]
+
+
+class LanguageKeypoints(nn.Module):
+    """Where the instruction's things are in a view: K keypoints, each an item the instruction picks out.
+
+    Query k scores every semantic id from the instruction vector v_y (:class:`NameItemScores`,
+    or :class:`LinearItemScores` in labkit 0.3's checkpoints); a softmax over the items present
+    in the masks gives weights a_k, and keypoint k is Σ_id a_k(id)·c(id), the weighted centroid
+    of those items (:func:`item_centroids`, pooled over the stacked frames, so an item the arm
+    hides in the newest frame is still found). A query that picks "the cyan star" returns the
+    star's centre. Not in the paper: labkit's addition (see the README), built on the paper's
+    inputs (the masks the aligned embedding reads).
+    """
+
+    def __init__(self, scores: nn.Module) -> None:
+        super().__init__()
+        self.scores = scores
+        self.queries, self.num_ids = scores.queries, scores.num_ids
+
+    def weights(self, masks: torch.Tensor, language: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The softmax weights a_k over the items present (B, K, ids) and the centroids (B, ids, 2)."""
         centroids, counts = item_centroids(masks, self.num_ids)
-        scores = self.query(language).float().reshape(masks.shape[0], self.queries, self.num_ids)
         present = counts > 0
         present[:, :FIRST_ITEM_ID] = False  # background and robot are never what an instruction names
-        weights = torch.softmax(scores.masked_fill(~present.unsqueeze(1), -1e4), dim=-1)  # (B, K, ids)
+        weights = torch.softmax(self.scores(language).masked_fill(~present.unsqueeze(1), -1e4), dim=-1)
+        return weights, centroids
+
+    def forward(self, masks: torch.Tensor, language: torch.Tensor) -> torch.Tensor:
+        """(B, n, h, w) masks and (B, L) instruction vectors → (B, 2·K): (u, v) per query."""
+        weights, centroids = self.weights(masks, language)
         return torch.einsum("bki,bic->bkc", weights, centroids).flatten(1)
 
 
@@ -199,6 +262,7 @@ class Policy(nn.Module):
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__()
         self.config = config
+        self._language = None  # the frozen encoder is shared, never part of the checkpoint
         self.embedding = ObjectEmbedding(NUM_SEMANTIC_IDS, config.embedding_dim) if config.embedding_dim else None
         trunk = resnet18(weights=None)  # trained from scratch
         trunk.conv1 = nn.Conv2d(config.in_channels, 64, kernel_size=7, stride=2, padding=3, bias=False)
@@ -211,7 +275,13 @@ class Policy(nn.Module):
             if not config.embedding_dim:
                 raise ValueError("keypoints look for the named things in the aligned embedding: "
                                  "they need embedding_dim > 0")
-            self.keypoints = LanguageKeypoints(config.language_dim, NUM_SEMANTIC_IDS, config.keypoints)
+            if config.keypoint_scoring == "names":
+                scores = NameItemScores(self.language.encode(item_names()), config.keypoints)
+            elif config.keypoint_scoring == "linear":
+                scores = LinearItemScores(config.language_dim, NUM_SEMANTIC_IDS, config.keypoints)
+            else:
+                raise ValueError(f"unknown keypoint_scoring {config.keypoint_scoring!r}; valid: names, linear")
+            self.keypoints = LanguageKeypoints(scores)
             # a linear map from the keypoints to the position (with keypoint_xy, the only source of x, y)
             terms = 2 * 2 * 2 * len(VIEWS) * config.keypoints + (2 if config.keypoint_xy else 0)
             self.keypoint_pos = nn.Linear(terms, 3)
@@ -221,7 +291,6 @@ class Policy(nn.Module):
             nn.Linear(config.hidden, config.hidden), nn.ReLU(),
             nn.Linear(config.hidden, 8),
         )
-        self._language = None  # the frozen encoder is shared, never part of the checkpoint
 
     @classmethod
     def from_config(cls, name: str | PolicyConfig, **overrides: Any) -> "Policy":
@@ -241,10 +310,10 @@ class Policy(nn.Module):
         if n != self.config.frames:
             raise ValueError(f"this policy stacks {self.config.frames} frame(s), got {n}")
         size = self.config.image_size
-        pixels = _resize(rgb.reshape(b * n, height, width, 3).movedim(-1, 1).float(), size, masks=False)
+        pixels = shrink(rgb.reshape(b * n, height, width, 3).movedim(-1, 1).float(), size, masks=False)
         masks = None
         if self.embedding is not None:
-            masks = _resize(seg.reshape(b * n, 1, height, width), size, masks=True)[:, 0]
+            masks = shrink(seg.reshape(b * n, 1, height, width), size, masks=True)[:, 0]
         image = aligned_input(pixels.movedim(1, -1), masks, self.embedding)  # F = [I; M'], (b·n, C, h, w)
         image = image.reshape(b, n, *image.shape[1:])
         return early_fusion(image), (masks.reshape(b, n, *size) if masks is not None else None)
@@ -285,17 +354,43 @@ class Policy(nn.Module):
                                  f"{self.config.language_dim}")
         return self._language
 
-    @torch.no_grad()
-    def act(self, history: list[dict[str, np.ndarray]], instruction: str) -> dict[str, Any]:
-        """The action for the latest observation of ``history`` (earlier ones feed the frame stack)."""
+    def _history_batch(self, history: list[dict[str, np.ndarray]], instruction: str) -> dict[str, torch.Tensor]:
+        """A batch of one from the latest observation of ``history`` (earlier ones feed the frame stack)."""
         from labkit.stacking import stack_observations
 
-        self.eval()
         stacked = stack_observations(history, self.config.frames)
         batch = {k: torch.from_numpy(v).unsqueeze(0) for k, v in stacked.items() if k != "ee_state"}
         batch["ee_state"] = torch.from_numpy(history[-1]["ee_state"]).unsqueeze(0)
         batch["language"] = self.language.encode([instruction])
-        out = self(batch)
+        return batch
+
+    @torch.no_grad()
+    def explain(self, history: list[dict[str, np.ndarray]], instruction: str) -> dict[str, Any]:
+        """Where the language keypoints are at the latest observation, and what their queries weigh.
+
+        Returns ``{"keypoints": {view: (K, 2) array of (u, v) in [-1, 1]}, "weights": {view: (K, ids)
+        array}, "image_size": (h, w)}``: the softmax weights over the items in view
+        (:class:`LanguageKeypoints`) and the network's image size that (u, v) spans, for
+        :func:`labkit.viz.keypoint_overlay`. A policy without keypoints has nothing to explain.
+        """
+        if self.keypoints is None:
+            raise ValueError(f"the {self.config.name!r} policy has no language keypoints (the paper's network); "
+                             "only the keypoint configurations can be explained")
+        self.eval()
+        batch = self._history_batch(history, instruction)
+        out: dict[str, Any] = {"keypoints": {}, "weights": {}, "image_size": self.config.image_size}
+        for view in VIEWS:
+            _, masks = self._view(batch[f"rgb_{view}"], batch[f"seg_{view}"])
+            weights, centroids = self.keypoints.weights(masks, batch["language"])
+            out["weights"][view] = weights[0].numpy()
+            out["keypoints"][view] = torch.einsum("ki,ic->kc", weights[0], centroids[0]).numpy()
+        return out
+
+    @torch.no_grad()
+    def act(self, history: list[dict[str, np.ndarray]], instruction: str) -> dict[str, Any]:
+        """The action for the latest observation of ``history`` (earlier ones feed the frame stack)."""
+        self.eval()
+        out = self(self._history_batch(history, instruction))
         pos = denormalize_pos(out["pos"][0]).numpy()
         rot = out["rot"][0].numpy()
         if not np.all(np.isfinite(rot)) or np.linalg.norm(rot) < 1e-6:
@@ -321,6 +416,11 @@ class Policy(nn.Module):
         with atomic_write(path) as file:
             torch.save(payload, file)
         return path
+
+
+#: Parameters that moved since labkit 0.3.0 (its checkpoints still load): old name → new name.
+_RENAMED = {"keypoints.query.weight": "keypoints.scores.query.weight",
+            "keypoints.query.bias": "keypoints.scores.query.bias"}
 
 
 class CheckpointError(ValueError):
@@ -353,7 +453,7 @@ def load_policy(path: str | Path, config: str | PolicyConfig | None = None) -> P
         if (isinstance(config, str) and saved.name != config) or (isinstance(config, PolicyConfig) and saved != wanted):
             raise CheckpointError(f"{path} holds a {saved.name!r} policy ({saved}), not the requested {wanted}")
     policy = Policy(saved)
-    state = {k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
+    state = {_RENAMED.get(k, k): v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
     try:
         policy.load_state_dict(state)
     except RuntimeError as error:

@@ -2,9 +2,11 @@
 
 The paper's recipe: Adam, learning rate 5e-4 decayed to 1e-5 by cosine
 annealing, mini-batches of 20, 450 epochs at 128×256 on a GPU, evaluation by 40
-rollouts every 10 epochs. That is ~18 hours on a 2-core CPU, so labkit also has
-a ``cpu`` recipe (smaller network input, bf16 autocast where the CPU has it).
-Both are listed in :data:`RECIPES`; ``train`` takes either.
+rollouts every 10 epochs. That is ~18 hours on a 2-core CPU. labkit's ``fast``
+recipe (the default) trains the same network on demonstrations rendered at
+64×128 that the network sees at 32×64, for a few epochs, in minutes; the
+``notebook`` recipe is a smaller version of it for notebooks 04–06. All are
+listed in :data:`RECIPES`; ``train`` takes any of them.
 
 A run writes into ``out``: ``last.pt`` (weights and optimizer, every epoch,
 atomically), ``best.pt`` (the best validation success so far) and
@@ -27,7 +29,6 @@ import torch
 
 from labkit.atomic import write_text
 from labkit.evaluation import VALIDATION_SEED, evaluate
-from labkit.oracle import ACTIONS_PER_EPISODE
 from labkit.policy import CheckpointError, Policy, PolicyConfig, bc_loss, get_config, load_policy, normalize_pos
 from labkit.progress import progress
 
@@ -45,14 +46,37 @@ class Recipe:
     lr_min: float = 1e-5
     precision: str = "auto"  # "auto": bf16 autocast where the CPU/GPU supports it, else fp32
     keypoint_lr: float = 1e-2  # the language keypoints (labkit's addition) learn faster than the rest
+    observation_size: tuple[int, int] = (128, 256)  # what its demonstrations are rendered at (`experiment` collects it)
+
+
+#: Epochs of the fast recipe (1000 demonstrations, validated after every epoch) and of the notebook
+#: recipe (300 demonstrations, validated once, at the end).
+FAST_EPOCHS = 5
+NOTEBOOK_EPOCHS = 8
 
 
 RECIPES: dict[str, Recipe] = {
+    # §5.2 as the paper ran it: a GPU job (about 8 hours on an RTX 2080 Ti)
     "paper": Recipe("paper", epochs=450, image_size=(128, 256), eval_every=10),
+    # session 3's CPU recipe (Table 2 of labkit 0.3.0): an hour of one core per row
     "cpu": Recipe("cpu", epochs=20, image_size=(64, 128), eval_every=5),
-    # notebooks 04-06: a minute on 2 cores (small demos at 64x128, the network sees 32x64)
-    "notebook": Recipe("notebook", epochs=10, image_size=(32, 64), eval_every=10),
+    # the default: 1000 demonstrations at 64x128, the network sees 32x64; minutes on 2 cores
+    "fast": Recipe("fast", epochs=FAST_EPOCHS, image_size=(32, 64), eval_every=1, observation_size=(64, 128)),
+    # notebooks 04-06: the fast recipe on fewer demonstrations, about two minutes on 2 cores
+    "notebook": Recipe("notebook", epochs=NOTEBOOK_EPOCHS, image_size=(32, 64), eval_every=NOTEBOOK_EPOCHS,
+                       observation_size=(64, 128)),
 }
+#: The recipe ``train`` and ``python -m labkit train`` use unless told otherwise.
+DEFAULT_RECIPE = "fast"
+
+
+def get_recipe(recipe: str | Recipe) -> Recipe:
+    """A recipe by name (or the recipe itself); a clear error for an unknown name."""
+    if isinstance(recipe, Recipe):
+        return recipe
+    if recipe not in RECIPES:
+        raise ValueError(f"unknown recipe {recipe!r}; valid: {', '.join(RECIPES)}")
+    return RECIPES[recipe]
 
 
 def bf16_available(device: torch.device) -> bool:
@@ -85,23 +109,8 @@ def _dataset(data, frames: int):
     from labkit.demos import DemoDataset
 
     if isinstance(data, DemoDataset):
-        if data.frames != frames:
-            return DemoDataset(data.path, frames=frames)
-        return data
+        return data if data.frames == frames else data.with_frames(frames)
     return DemoDataset(data, frames=frames)
-
-
-def _batch(ds, index: np.ndarray, language: torch.Tensor, episode_of: np.ndarray) -> dict[str, torch.Tensor]:
-    """Gather transitions ``index`` straight from the dataset's uint8 arrays (no per-item Python)."""
-    frames = ds.frame_index[index]  # (B, n) observation ids, the last one the action was taken in
-    steps = frames[:, -1]
-    batch = {key: torch.from_numpy(ds.obs[key][frames]) for key in ("rgb_top", "rgb_front", "seg_top", "seg_front")}
-    batch["ee_state"] = torch.from_numpy(ds.obs["ee_state"][steps])
-    batch["language"] = language[episode_of[index]]
-    batch["pos"] = normalize_pos(torch.from_numpy(ds.actions["action_pos"][index]))
-    batch["rot"] = torch.from_numpy(ds.actions["action_rot"][index])
-    batch["release"] = torch.from_numpy(ds.actions["action_release"][index].astype(np.float32))
-    return batch
 
 
 def _parameter_groups(policy: Policy, recipe: Recipe) -> list[dict[str, Any]]:
@@ -132,87 +141,102 @@ def trained_config(config: str | PolicyConfig, recipe: Recipe, observation_size:
 
 
 def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_every: int | None = None,
-          eval_episodes: int = 40, seed: int = 0, out: str | Path | None = None, recipe: str | Recipe = "cpu",
-          device: str | None = None, n_distractors: int = 1, quiet: bool = False) -> TrainResult:
-    """Behavioural cloning of ``config`` ("ours", "no_embedding", "no_stacking") on demonstrations ``data``.
+          eval_episodes: int = 40, seed: int = 0, out: str | Path | None = None, recipe: str | Recipe = DEFAULT_RECIPE,
+          device: str | None = None, n_distractors: int = 1) -> TrainResult:
+    """Behavioural cloning of ``config`` ("ours", "no_embedding", "no_stacking", …) on demonstrations ``data``.
 
     ``data``: a :class:`~labkit.demos.DemoDataset` or its folder. ``eval_every=0``: no rollouts.
     ``out``: a folder for checkpoints and history (resumes if it holds a run of the same settings).
     """
-    recipe = RECIPES[recipe] if isinstance(recipe, str) else recipe
+    recipe = get_recipe(recipe)
     epochs = recipe.epochs if epochs is None else int(epochs)
     eval_every = recipe.eval_every if eval_every is None else int(eval_every)
     ds = _dataset(data, (config if isinstance(config, PolicyConfig) else get_config(config)).frames)
     config = trained_config(config, recipe, ds.image_size)
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    use_bf16 = recipe.precision == "bf16" or (recipe.precision == "auto" and bf16_available(dev))
     torch.manual_seed(seed)
-    policy = Policy(config).to(dev)  # channels_last measured slower with bf16 autocast on this CPU
-    optimizer = torch.optim.Adam(_parameter_groups(policy, recipe), lr=recipe.lr)
-    steps_per_epoch = math.ceil(len(ds) / recipe.batch_size)
-    total_steps = max(1, epochs * steps_per_epoch)
+    policy = Policy(config).to(dev)
+    optimizer = torch.optim.Adam(_parameter_groups(policy, recipe), lr=recipe.lr, **_adam_options(dev))
+    total_steps = max(1, epochs * math.ceil(len(ds) / recipe.batch_size))
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=total_steps, eta_min=recipe.lr_min)
     settings = {"config": dataclasses.asdict(config), "recipe": dataclasses.asdict(recipe), "epochs": epochs,
                 "eval_every": eval_every, "eval_episodes": eval_episodes, "seed": seed,
                 "n_distractors": n_distractors, "data": _fingerprint(ds)}
-    history: list[dict[str, Any]] = []
-    best: float | None = None
-    start_epoch = 0
     out_dir = Path(out) if out is not None else None
-    if out_dir is not None:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        last = out_dir / "last.pt"
-        if last.exists():
-            start_epoch, history, best = _resume(last, settings, policy, optimizer, schedule)
+    start_epoch, history, best = 0, [], None
+    if out_dir is not None and (out_dir / "last.pt").exists():
+        start_epoch, history, best = _resume(out_dir / "last.pt", settings, policy, optimizer, schedule)
     language = policy.language.encode(ds.instructions).to(dev)  # frozen: every instruction encoded once
-    episode_of = np.repeat(np.arange(ds.episodes), ACTIONS_PER_EPISODE)
-    exclude = {int(s) for s in ds.seeds}
+    use_bf16 = recipe.precision == "bf16" or (recipe.precision == "auto" and bf16_available(dev))
     bar = progress(total=epochs, desc=f"train {config.name}", initial=start_epoch, unit="epoch")
     for epoch in range(start_epoch + 1, epochs + 1):
-        started = time.perf_counter()
-        policy.train()
-        order = np.random.default_rng([seed, epoch]).permutation(len(ds))
-        sums = {"loss": 0.0, "pos": 0.0, "rot": 0.0, "release": 0.0}
-        for first in range(0, len(ds), recipe.batch_size):
-            batch = {k: v.to(dev) for k, v in _batch(ds, order[first:first + recipe.batch_size], language,
-                                                     episode_of).items()}
-            with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=use_bf16):
-                pred = policy(batch)
-            pred = {k: v.float() for k, v in pred.items()}
-            loss, terms = bc_loss(pred, batch, config.loss_weights)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            schedule.step()
-            share = len(batch["pos"]) / len(ds)
-            sums["loss"] += loss.item() * share
-            for k, v in terms.items():
-                sums[k] += v.item() * share
-        record: dict[str, Any] = {"epoch": epoch, **{k: round(v, 6) for k, v in sums.items()},
-                                  "lr": schedule.get_last_lr()[0], "train_s": round(time.perf_counter() - started, 2)}
+        record = _train_epoch(policy, optimizer, schedule, ds, language, recipe, epoch, seed, dev, use_bf16)
         if eval_every and (epoch % eval_every == 0 or epoch == epochs):
-            t = time.perf_counter()
-            policy.cpu()
-            result = evaluate(policy, episodes=eval_episodes, seed=VALIDATION_SEED, n_distractors=n_distractors,
-                              exclude_seeds=exclude, keep_rollouts=False)
-            policy.to(dev)
-            record.update(success_rate=result["success_rate"], eval_s=round(time.perf_counter() - t, 2))
-            if best is None or result["success_rate"] > best:
-                best = result["success_rate"]
+            record.update(_validate(policy, eval_episodes, n_distractors, {int(s) for s in ds.seeds}, dev))
+            if best is None or record["success_rate"] > best:
+                best = record["success_rate"]
                 if out_dir is not None:
                     policy.save(out_dir / "best.pt", extra={"epoch": epoch, "success_rate": best, "settings": settings})
         history.append(record)
         if out_dir is not None:
-            state = {"epoch": epoch, "history": history, "best": best, "settings": settings,
-                     "optimizer": optimizer.state_dict(), "schedule": schedule.state_dict()}
-            policy.save(out_dir / "last.pt", extra=state)
-            write_text(out_dir / "history.json",
-                       json.dumps({"settings": settings, "history": history, "best_success": best}, indent=1) + "\n")
+            _save_run(out_dir, policy, optimizer, schedule, settings, history, best)
         bar.update(1)
-        bar.set_postfix(loss=f"{sums['loss']:.4f}", **({"success": record["success_rate"]} if "success_rate" in record else {}))
+        bar.set_postfix(loss=f"{record['loss']:.4f}", **({"success": record["success_rate"]} if "success_rate" in record else {}))
     bar.close()
     policy.cpu().eval()
     return TrainResult(policy=policy, history=history, best_success=best, out=out_dir)
+
+
+def _adam_options(device: torch.device) -> dict[str, Any]:
+    """Adam's fused kernel: one pass over all 11 M parameters instead of a dozen (~20 ms a step on a CPU)."""
+    return {"fused": True} if device.type in ("cpu", "cuda") else {}
+
+
+def _train_epoch(policy: Policy, optimizer, schedule, ds, language: torch.Tensor, recipe: Recipe, epoch: int,
+                 seed: int, dev: torch.device, use_bf16: bool) -> dict[str, Any]:
+    """One pass over the transitions in a seeded order; the epoch's mean loss terms and its time."""
+    started = time.perf_counter()
+    policy.train()
+    order = np.random.default_rng([seed, epoch]).permutation(len(ds))
+    sums = {"loss": 0.0, "pos": 0.0, "rot": 0.0, "release": 0.0}
+    for first in range(0, len(ds), recipe.batch_size):
+        batch = ds.batch(order[first:first + recipe.batch_size], image_size=policy.config.image_size)
+        batch = {k: v.to(dev) for k, v in batch.items()}
+        batch["language"] = language[batch["episode"]]
+        batch["pos"] = normalize_pos(batch["pos"])  # the loss compares positions in workspace units
+        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=use_bf16):
+            pred = policy(batch)
+        loss, terms = bc_loss({k: v.float() for k, v in pred.items()}, batch, policy.config.loss_weights)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        schedule.step()
+        share = len(batch["pos"]) / len(ds)
+        sums["loss"] += loss.item() * share
+        for k, v in terms.items():
+            sums[k] += v.item() * share
+    return {"epoch": epoch, **{k: round(v, 6) for k, v in sums.items()}, "lr": schedule.get_last_lr()[0],
+            "train_s": round(time.perf_counter() - started, 2)}
+
+
+def _validate(policy: Policy, episodes: int, n_distractors: int, exclude: set[int], dev: torch.device) -> dict[str, Any]:
+    """Success rate over ``episodes`` validation rollouts (seeds from VALIDATION_SEED, never a demo's)."""
+    started = time.perf_counter()
+    policy.cpu()
+    result = evaluate(policy, episodes=episodes, seed=VALIDATION_SEED, n_distractors=n_distractors,
+                      exclude_seeds=exclude, keep_rollouts=False)
+    policy.to(dev)
+    return {"success_rate": result["success_rate"], "eval_s": round(time.perf_counter() - started, 2)}
+
+
+def _save_run(out_dir: Path, policy: Policy, optimizer, schedule, settings: dict[str, Any],
+              history: list[dict[str, Any]], best: float | None) -> None:
+    """``last.pt`` (weights, optimizer, schedule: a resumable state) and ``history.json``, both atomic."""
+    state = {"epoch": history[-1]["epoch"], "history": history, "best": best, "settings": settings,
+             "optimizer": optimizer.state_dict(), "schedule": schedule.state_dict()}
+    policy.save(out_dir / "last.pt", extra=state)
+    write_text(out_dir / "history.json",
+               json.dumps({"settings": settings, "history": history, "best_success": best}, indent=1) + "\n")
 
 
 def _resume(last: Path, settings: dict[str, Any], policy: Policy, optimizer, schedule):

@@ -363,3 +363,116 @@ def failure_cases(rollouts: Sequence, view: str = "top", max_frames: int = 5) ->
                 ax.imshow(rollout.observations[t][f"rgb_{view}"])
                 ax.set_title("start" if t == 0 else f"after action {t}", fontsize=7)
     return _finish(fig)
+
+
+# --------------------------------------------------------------------------- keypoints and failures
+
+#: Colours of the K keypoints in overlays (one per query), and the marker sizes, points.
+KEYPOINT_COLORS = ("#ff2d95", "#00e5ff", "#ffe600", "#7cff4f", "#ff8c00", "#b388ff")
+KEYPOINT_MARKER_PT = 9
+ACTION_MARKER_PT = 12
+
+
+def world_to_pixels(points_m: np.ndarray, view: str, image_size: tuple[int, int]) -> np.ndarray:
+    """World points (N, 3) in metres → (N, 2) pixel (row, col) in a ``view`` image of ``image_size``.
+
+    The same camera matrices the simulator renders with (``labkit.env.CAMERAS``).
+    """
+    import pybullet as p
+
+    from labkit.env import CAMERAS
+
+    if view not in CAMERAS:
+        raise ValueError(f"view must be one of {', '.join(CAMERAS)}, got {view!r}")
+    cam, (h, w) = CAMERAS[view], image_size
+    view_m = np.array(p.computeViewMatrix(cam.eye_m, cam.target_m, cam.up)).reshape(4, 4).T
+    proj = np.array(p.computeProjectionMatrixFOV(cam.fov_deg, w / h, cam.near_m, cam.far_m)).reshape(4, 4).T
+    points = np.atleast_2d(np.asarray(points_m, dtype=float))
+    clip = (proj @ view_m @ np.c_[points, np.ones(len(points))].T).T
+    ndc = clip[:, :3] / clip[:, 3:4]
+    return np.stack([(1.0 - ndc[:, 1]) / 2.0 * h - 0.5, (ndc[:, 0] + 1.0) / 2.0 * w - 0.5], axis=1)
+
+
+def keypoint_pixels(keypoints: np.ndarray, network_size: tuple[int, int], image_size: tuple[int, int]) -> np.ndarray:
+    """Keypoints (K, 2) as (u, v) in [-1, 1] over the network's pixels → (K, 2) (row, col) in the image.
+
+    The network sees every k-th pixel of the masks (centre sampled), so network pixel j is image
+    pixel j·k + k//2.
+    """
+    (nh, nw), (h, w) = network_size, image_size
+    k = h // nh
+    u, v = np.asarray(keypoints, dtype=float).T
+    return np.stack([(v + 1.0) / 2.0 * (nh - 1) * k + k // 2, (u + 1.0) / 2.0 * (nw - 1) * k + k // 2], axis=1)
+
+
+def _draw_keypoints(ax, obs: Mapping[str, np.ndarray], explanation: Mapping, view: str) -> list[str]:
+    """Mark each keypoint on ``ax``; returns one legend line per query: the items it weighs most."""
+    h, w = np.asarray(obs[f"rgb_{view}"]).shape[:2]
+    pixels = keypoint_pixels(explanation["keypoints"][view], explanation["image_size"], (h, w))
+    lines = []
+    for k, ((row, col), weights) in enumerate(zip(pixels, explanation["weights"][view])):
+        color = KEYPOINT_COLORS[k % len(KEYPOINT_COLORS)]
+        ax.plot(col, row, marker="o", markersize=KEYPOINT_MARKER_PT, markerfacecolor="none", markeredgewidth=2,
+                color=color)
+        ax.text(col, row, str(k + 1), color=color, fontsize=7, ha="center", va="center", fontweight="bold")
+        top = np.argsort(weights)[::-1][:2]
+        lines.append(f"{k + 1}: " + ", ".join(f"{catalog.item_name(int(i))} {weights[i]:.0%}" for i in top
+                                               if weights[i] >= 0.01))
+    return lines
+
+
+def keypoint_overlay(obs: Mapping[str, np.ndarray], explanation: Mapping, title: str | None = None) -> Figure:
+    """Both views with the policy's language keypoints drawn on them (:meth:`labkit.Policy.explain`).
+
+    Each numbered circle is one query's keypoint: the weighted centre of the items it picks; the
+    legend under each view names the items each query weighs most, with their weights.
+    """
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.4), constrained_layout=True)
+    for ax, view in zip(axes, ("top", "front")):
+        ax.imshow(obs[f"rgb_{view}"])
+        ax.set_axis_off()
+        lines = _draw_keypoints(ax, obs, explanation, view)
+        ax.set_title(f"{view} view", fontsize=9)
+        ax.text(0.0, -0.04, "\n".join(lines), transform=ax.transAxes, fontsize=7, va="top", family="monospace")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return _finish(fig)
+
+
+def explained_rollout(rollout, explanations: Sequence[Mapping], env_views: Sequence[str] = ("top", "front")) -> Figure:
+    """A rollout step by step: both views at every action with the target, the move and the keypoints.
+
+    Column t is the observation action t+1 was taken in. The named item the oracle would go for
+    (the object while the cup is empty, the container while it holds something) is outlined in
+    white; the red cross is where the policy sent the tip; the numbered circles are the keypoints
+    (``explanations[t]`` from :meth:`labkit.Policy.explain` on the observations up to t).
+    """
+    from labkit.catalog import parse_instruction, semantic_id
+
+    if not rollout.actions:
+        raise ValueError("this rollout took no action: there is nothing to explain")
+    if len(explanations) != len(rollout.actions):
+        raise ValueError(f"need one explanation per action ({len(rollout.actions)}), got {len(explanations)}")
+    named = parse_instruction(rollout.instruction)
+    steps = len(rollout.actions)
+    fig = plt.figure(figsize=(2.6 * steps, 2.2 * len(env_views) + 0.9), constrained_layout=True)
+    fig.suptitle(f"{rollout.instruction!r} (seed {rollout.seed}): {rollout_outcome(rollout)}", fontsize=9)
+    axes = np.atleast_2d(fig.subplots(len(env_views), steps, squeeze=False))
+    for t, action in enumerate(rollout.actions):
+        obs = rollout.observations[t]
+        target = named.pick if obs["ee_state"][0] > 0.5 else named.place
+        for row, view in enumerate(env_views):
+            ax = axes[row, t]
+            rgb, mask = np.asarray(obs[f"rgb_{view}"]), np.asarray(obs[f"seg_{view}"])
+            image = rgb.copy()
+            image[mask_edges(mask == semantic_id(target)) & (mask == semantic_id(target))] = 255
+            ax.imshow(image)
+            ax.set_axis_off()
+            r, c = world_to_pixels(np.asarray(action["pos"])[None], view, rgb.shape[:2])[0]
+            ax.plot(c, r, marker="x", color="red", markersize=ACTION_MARKER_PT, markeredgewidth=2)
+            _draw_keypoints(ax, obs, explanations[t], view)
+            if row == 0:
+                x, y, z = np.asarray(action["pos"], dtype=float)
+                ax.set_title(f"action {t + 1}: ({x:.2f}, {y:.2f}, {z:.2f}) m, release {int(action['release'])}\n"
+                             f"target: {' '.join(target)}", fontsize=7)
+    return _finish(fig)

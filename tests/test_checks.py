@@ -150,7 +150,13 @@ def test_waypoint(capsys: pytest.CaptureFixture[str]) -> None:
         first = checks.PlanningScene(checks.STAR, checks.PAN, (0.52, 0.17, 0.0), (0.54, -0.18, 0.0))
         return oracle.waypoint(first, step)
 
+    def into_the_table(env, step):  # pressed PRESS_DEPTH_M down without stopping at the table top
+        if step == 1:
+            return env.grasp_point(env.instruction.pick) - [0.0, 0.0, oracle.PRESS_DEPTH_M], 0
+        return oracle.waypoint(env, step)
+
     fails(checks.check_waypoint, no_press, "action 2", "grasp point itself", "PRESS_DEPTH_M below")
+    fails(checks.check_waypoint, into_the_table, "action 2", "below the table top", "never below the table top")
     fails(checks.check_waypoint, swapped_drop, "action 3", "arguments swapped", "container first")
     fails(checks.check_waypoint, always_released, "action 1", "release flag", "must stay on")
     fails(checks.check_waypoint, hard_coded, "red block")
@@ -217,7 +223,7 @@ def test_algorithm_1(capsys: pytest.CaptureFixture[str]) -> None:
             attempt += 1
         return kept, failed
 
-    fails(checks.check_algorithm_1, keeps_failures, r"kept attempt\(s\) \[2\]", "f_eval rejects")
+    fails(checks.check_algorithm_1, keeps_failures, r"kept attempt\(s\) \[0, 2\]", "f_eval rejects")
     fails(checks.check_algorithm_1, plain_seeds, "episode_seed")
     fails(checks.check_algorithm_1, lambda env, n, seed=0: None, r"return \(kept, failed\)")
 

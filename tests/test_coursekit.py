@@ -235,21 +235,62 @@ def test_exercise_falls_back_to_the_reference(capsys: pytest.CaptureFixture[str]
     solved = exercise(area, reference_area)
     assert solved(2, 3) == 6 and solved(w=4, h=5) == 20
     assert calls == [(2, 3)]  # tried once only
-    assert capsys.readouterr().out == (
-        "Exercise not answered yet (multiply the two sides) — using labkit's reference "
-        "test_coursekit.reference_area.\n"
-    )
+    out = capsys.readouterr().out
+    assert out == "Exercise not answered yet: the cells below use labkit's own version until you answer it.\n"
+    assert "reference_area" not in out and "multiply" not in out  # neither the reference's name nor the hint again
 
 
 def test_exercise_default_hint_reads_well(capsys: pytest.CaptureFixture[str]) -> None:
     namespace: dict = {}
     exec(strip_solutions("def area(w, h):\n    ### BEGIN SOLUTION\n    ### END SOLUTION"),
          namespace)
+    with pytest.raises(NotImplementedError, match="write your code where it says YOUR CODE HERE"):
+        namespace["area"](2, 3)
     assert exercise(namespace["area"], reference_area)(2, 3) == 6
-    assert capsys.readouterr().out == (
-        "Exercise not answered yet (write your code where it says YOUR CODE HERE) — using "
-        "labkit's reference test_coursekit.reference_area.\n"
-    )
+    assert capsys.readouterr().out.startswith("Exercise not answered yet: the cells below use labkit's own version")
+
+
+# --------------------------------------------------------------------------- hints guide, never answer
+
+#: A hint may share this many consecutive code tokens with its answer, no more ("x.sum(dim" is 5).
+HINT_SHARED_TOKENS_MAX = 4
+
+
+def _code_tokens(text: str) -> list[str]:
+    """Names, numbers and operators of a text, as a tokenizer would cut code (case kept)."""
+    return re.findall(r"[A-Za-z_][A-Za-z_0-9]*|\d+(?:\.\d*)?|\*\*|==|!=|<=|>=|//|[^\sA-Za-z_0-9]", text)
+
+
+def _shared_run(hint: str, answer: str) -> list[str]:
+    """The longest run of consecutive tokens the hint copies from the answer."""
+    a, h = _code_tokens(answer), _code_tokens(hint)
+    best: list[str] = []
+    for i in range(len(h)):
+        for j in range(len(a)):
+            k = 0
+            while i + k < len(h) and j + k < len(a) and h[i + k] == a[j + k]:
+                k += 1
+            if k > len(best):
+                best = h[i:i + k]
+    return best
+
+
+def test_a_hint_that_copies_the_answer_is_caught() -> None:
+    answer = "image = rgb.movedim(-1, -3).float() / 255.0"
+    assert len(_shared_run("rgb.movedim(-1, -3).float() / 255", answer)) > HINT_SHARED_TOKENS_MAX
+    assert len(_shared_run("channels go first; scale to [0, 1]", answer)) <= HINT_SHARED_TOKENS_MAX
+
+
+@pytest.mark.parametrize("path", sorted((REPO / "solutions").glob("*.ipynb")), ids=lambda p: p.stem)
+def test_hints_name_the_idea_not_the_code(path: Path) -> None:
+    """No hint (the text a student sees before answering) holds a run of its answer's code."""
+    nb = nbformat.read(path, as_version=4)
+    regions = [(hint, answer) for cell in nb.cells if cell.cell_type == "code"
+               for hint, answer in coursekit.solution_regions(cell.source) if hint]
+    assert regions, f"{path.name} has no hinted exercise"
+    for hint, answer in regions:
+        shared = _shared_run(hint, answer)
+        assert len(shared) <= HINT_SHARED_TOKENS_MAX, f"{path.name}: hint {hint!r} copies {' '.join(shared)!r}"
 
 
 def test_exercise_uses_an_answer(capsys: pytest.CaptureFixture[str]) -> None:

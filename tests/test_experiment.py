@@ -20,8 +20,9 @@ def test_missing_and_foreign_results(tmp_path):
     (tmp_path / "table2.json").write_text(json.dumps({"rows": []}))
     with pytest.raises(ValueError, match="not a labkit Table 2"):
         load_table(tmp_path / "table2.json")
-    assert results_path(tmp_path, "cpu").name == "table2.json"
+    assert results_path(tmp_path, "fast").name == "table2.json"  # the default recipe's
     assert results_path(tmp_path, "paper").name == "table2_paper.json"
+    assert results_path(tmp_path, "cpu").name == "table2_cpu.json"
 
 
 def test_tiny_run_writes_rows_resumes_and_ships(tmp_path):
@@ -40,7 +41,9 @@ def test_tiny_run_writes_rows_resumes_and_ships(tmp_path):
     assert (tmp_path / "results" / "table2.json").stat().st_mtime_ns == mtime
     assert not (tmp_path / "ours.pt").exists()  # only the ours row ships a checkpoint
     text = format_table(stored)
-    assert "no_stacking" in text and "82.5%" in text and set(TABLE2_ROWS) >= set(stored["rows"])
+    assert "| no_stacking | keypoints | — |" in text and set(TABLE2_ROWS) >= set(stored["rows"])
+    paper_row = dict(stored["rows"]["no_stacking"], network="paper")
+    assert "| paper_no_stacking | paper | 82.5% |" in format_table({"rows": {"paper_no_stacking": paper_row}})
 
 
 def test_rows_of_another_config_are_retrained():

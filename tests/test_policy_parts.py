@@ -221,14 +221,14 @@ def test_item_centroids_by_hand():
 
 
 def test_language_keypoints_follow_the_scored_item():
-    from labkit.policy import LanguageKeypoints
+    from labkit.policy import LanguageKeypoints, LinearItemScores
 
-    kp = LanguageKeypoints(language_dim=4, num_ids=10, queries=1)
+    kp = LanguageKeypoints(LinearItemScores(language_dim=4, num_ids=10, queries=1))
     with torch.no_grad():
-        kp.query.weight.zero_()
-        kp.query.bias.zero_()
-        kp.query.weight[5, 0] = 50.0  # language feature 0 votes for id 5
-        kp.query.weight[0, 0] = 500.0  # ...and, louder, for the background, which must never be chosen
+        kp.scores.query.weight.zero_()
+        kp.scores.query.bias.zero_()
+        kp.scores.query.weight[5, 0] = 50.0  # language feature 0 votes for id 5
+        kp.scores.query.weight[0, 0] = 500.0  # ...and, louder, for the background, which must never be chosen
     masks = torch.zeros(1, 1, 3, 5, dtype=torch.uint8)
     masks[0, 0, 2, 4] = 5
     masks[0, 0, 0, 0] = 6
@@ -237,6 +237,41 @@ def test_language_keypoints_follow_the_scored_item():
     assert torch.allclose(point, torch.tensor([[1.0, 1.0]]), atol=1e-4)  # id 5's corner
     absent = kp(torch.zeros(1, 1, 3, 5, dtype=torch.uint8), torch.tensor([[1.0, 0.0, 0.0, 0.0]]))
     assert torch.all(torch.isfinite(absent))  # nothing present: a finite (0, 0)-ish point, not NaN
+
+
+def test_name_scores_pick_the_named_items_before_any_training(encoder):
+    """Untrained, the name scorer already ranks the instruction's object and container first."""
+    from labkit.catalog import ITEMS, format_instruction, is_container, semantic_id
+    from labkit.policy import NameItemScores, item_names
+
+    scores = NameItemScores(encoder.encode(item_names()), queries=1)
+    objects = [i for i in ITEMS if not is_container(i)]
+    containers = [i for i in ITEMS if is_container(i)]
+    pairs = [(objects[k], containers[(3 * k) % len(containers)]) for k in range(len(objects))]
+    with torch.no_grad():
+        s = scores(encoder.encode([format_instruction(o, c) for o, c in pairs]))[:, 0]  # (B, ids)
+    object_ids = torch.tensor([semantic_id(i) for i in objects])
+    container_ids = torch.tensor([semantic_id(i) for i in containers])
+    for row, (o, c) in zip(s, pairs):
+        assert object_ids[row[object_ids].argmax()] == semantic_id(o)
+        assert container_ids[row[container_ids].argmax()] == semantic_id(c)
+
+
+def test_unknown_keypoint_scoring():
+    with pytest.raises(ValueError, match="valid: names, linear"):
+        Policy.from_config("ours", keypoint_scoring="words")
+
+
+def test_a_labkit_0_3_checkpoint_still_loads(tmp_path):
+    """Checkpoints written before the scorers became modules (keypoints.query.*) still load."""
+    old = Policy.from_config("ours", keypoint_scoring="linear", image_size=(16, 32), observation_size=(16, 32))
+    path = old.save(tmp_path / "old.pt")
+    payload = torch.load(path, weights_only=True)
+    payload["state_dict"] = {k.replace("keypoints.scores.query", "keypoints.query"): v
+                             for k, v in payload["state_dict"].items()}
+    torch.save(payload, path)
+    loaded = load_policy(path)
+    assert torch.equal(loaded.keypoints.scores.query.weight, old.keypoints.scores.query.weight)
 
 
 def test_keypoints_need_the_embedding():

@@ -107,12 +107,12 @@ def test_keypoints_learn_at_their_own_rate():
     from labkit.policy import Policy, get_config
     from labkit.training import RECIPES, _parameter_groups
 
-    recipe = RECIPES["cpu"]
+    recipe = RECIPES["fast"]
     ours = Policy(get_config("ours", image_size=(16, 32)))
     base, fast = _parameter_groups(ours, recipe)
     assert fast["lr"] == recipe.keypoint_lr and "lr" not in base
     fast_ids = {id(p) for p in fast["params"]}
-    assert {id(ours.keypoint_pos.weight), id(ours.keypoints.query.weight)} <= fast_ids
+    assert {id(ours.keypoint_pos.weight), id(ours.keypoints.scores.project), id(ours.keypoints.scores.log_scale)} <= fast_ids
     assert len(fast_ids) + len(base["params"]) == len(list(ours.parameters()))
     (only,) = _parameter_groups(Policy(get_config("no_embedding", image_size=(16, 32))), recipe)
     assert len(only["params"]) == len(list(Policy(get_config("no_embedding", image_size=(16, 32))).parameters()))
