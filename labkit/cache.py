@@ -31,7 +31,7 @@ NOTEBOOK_OBSERVATION_SIZE = (64, 128)
 NOTEBOOK_WORKERS = 2
 #: Fresh episodes a notebook judges a policy it trained on (about 10 s per policy).
 NOTEBOOK_EVAL_EPISODES = 20
-#: The least gap in success rate notebooks 04 and 05 assert between a policy and its ablation.
+#: The least gap in success rate notebook 04 asserts between `ours` and `no_embedding`: more than 20 episodes of noise explain.
 CLEAR_MARGIN = 0.5
 #: Characters of the settings hash in a cache folder's name.
 HASH_CHARS = 12
@@ -44,9 +44,15 @@ def data_dir() -> Path:
     return Path(labkit.__file__).resolve().parents[1] / "data"
 
 
+#: Environment variable that moves the notebooks' cache elsewhere (a fresh, empty one for the
+#: cold-cache timings of ``benchmarks/notebook_times.py``, or a bigger disk).
+CACHE_ENV = "LABKIT_NOTEBOOK_CACHE"
+
+
 def cache_dir() -> Path:
-    """``data/cache/``: everything in it can be deleted and is made again on demand."""
-    return data_dir() / "cache"
+    """``data/cache/`` (or ``$LABKIT_NOTEBOOK_CACHE``): everything in it can be deleted and is made again on demand."""
+    override = os.environ.get(CACHE_ENV)
+    return Path(override) if override else data_dir() / "cache"
 
 
 def settings_hash(settings: dict[str, Any]) -> str:

@@ -11,12 +11,14 @@ The file is written by the run only; notebook 07 and the README read it.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import platform
 import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from labkit.atomic import write_text
@@ -35,10 +37,10 @@ PAPER_HARDWARE = "NVIDIA RTX 2080 Ti, 450 epochs per row (about 8 hours)"
 #: Failed test rollouts kept per row for Figure 4-style pictures.
 FAILURES_KEPT = 3
 RESULTS_FORMAT = 1
-#: Held-out episodes notebook 07 rolls out live, and its homework's sweep.
+#: Held-out episodes notebook 07 rolls out live, and its homework's sweep (about 10 s at 64x128).
 NOTEBOOK_LIVE_EPISODES = 3
-HOMEWORK_DISTRACTORS = (1, 3)
-HOMEWORK_EPISODES = 5
+HOMEWORK_DISTRACTORS = (1, 4)
+HOMEWORK_EPISODES = 20
 
 
 def device_name(device: torch.device) -> str:
@@ -108,7 +110,9 @@ def run_table2(demos: str | Path | None = None, results: str | Path = "data/resu
     dataset = DemoDataset(demos)
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     table = load_table(out_file) if out_file.exists() else {"format": RESULTS_FORMAT, "recipe": recipe, "rows": {}}
-    settings = {"recipe": recipe, "epochs": epochs, "eval_every": eval_every, "eval_episodes": eval_episodes,
+    # everything that decides a row, the recipe's own values included (a recipe can change between versions)
+    settings = {"recipe": recipe, "recipe_values": json.loads(json.dumps(dataclasses.asdict(chosen))),
+                "epochs": epochs, "eval_every": eval_every, "eval_episodes": eval_episodes,
                 "test_episodes": test_episodes, "test_seed": test_seed, "n_demos": n_demos, "seed": seed}
     for name in rows:
         done = table["rows"].get(name)
@@ -154,7 +158,8 @@ def _row(name: str, dataset, settings: dict[str, Any], run_dir: Path, results: P
         "test_seeds": [test["seeds"][0], test["seeds"][-1]],
         "eval_episodes": settings["eval_episodes"],
         "validation_seed": VALIDATION_SEED,
-        "selected_epoch": max(validation, key=lambda v: v["success_rate"])["epoch"] if validation else None,
+        # the checkpoint train() kept: the best validation, the later one on a tie
+        "selected_epoch": max(validation, key=lambda v: (v["success_rate"], v["epoch"]))["epoch"] if validation else None,
         "epochs": history[-1]["epoch"] if history else 0,
         "success_history": validation,
         "loss_history": [{"epoch": h["epoch"], "loss": h["loss"]} for h in history],
@@ -242,6 +247,78 @@ def failure_kind(rollout) -> str:
     return "held the named object but did not leave it in the container"
 
 
+#: A move farther than this from where the oracle would go (on the table, x and y) counts as wrong:
+#: the oracle's own noise is 3 mm, and a grasp 20 mm off still grips 98 % of the time.
+WRONG_MOVE_TOLERANCE_M = 0.02
+
+
+def lookalikes(item: tuple[str, str], items) -> list[tuple[str, str]]:
+    """The items of a scene that share a color or a shape with ``item`` (and are not it)."""
+    return [other for other in items if other != tuple(item) and (other[0] == item[0] or other[1] == item[1])]
+
+
+def first_wrong_move(rollout, n_distractors: int = 1) -> dict[str, Any] | None:
+    """The first move of a rollout that lands more than WRONG_MOVE_TOLERANCE_M from the oracle's target.
+
+    The rollout is replayed in its scene (same seed, same actions: the simulator is deterministic)
+    and, before each move, the oracle's noiseless waypoint is read. Returns ``None`` if no move
+    was wrong, else the step (0-based), the item the move was for, the error, the scene item nearest
+    to where the tip went, and the look-alikes of the target (same color or shape) with the distance
+    from the move to the midpoint between each and the target, the mark of a choice split between
+    them.
+    """
+    from labkit.catalog import parse_instruction
+    from labkit.env import PutInEnv
+    from labkit.oracle import ACTIONS_PER_EPISODE, waypoint
+
+    size = tuple(np.asarray(rollout.observations[0]["rgb_top"]).shape[:2])
+    env = PutInEnv(n_distractors=n_distractors, image_size=size)
+    _, info = env.reset(seed=rollout.seed)
+    named = parse_instruction(rollout.instruction)
+    try:
+        if info["instruction"] != rollout.instruction:
+            raise ValueError(f"seed {rollout.seed} with {n_distractors} distractor(s) is not this rollout's scene "
+                             f"({info['instruction']!r}, not {rollout.instruction!r}); replay needs an episode of "
+                             "labkit.evaluate (seeded scene, sampled instruction)")
+        for t, action in enumerate(rollout.actions):
+            target, _ = waypoint(env, min(t, ACTIONS_PER_EPISODE - 1))
+            went = np.asarray(action["pos"], dtype=float)[:2]
+            error_m = float(np.linalg.norm(went - target[:2]))
+            if error_m > WRONG_MOVE_TOLERANCE_M:
+                aim = named.pick if env.holding is None else named.place
+                centre = {item: env.item_pose(item)[0][:2] for item in env.items}
+                candidates = [item for item in env.items if item != env.holding]  # not what hangs from the cup
+                nearest = min(candidates, key=lambda item: np.linalg.norm(went - centre[item]))
+                split = {" ".join(other): 1000 * float(np.linalg.norm(went - (centre[aim] + centre[other]) / 2))
+                         for other in lookalikes(aim, env.items)}
+                return {"step": t, "for": " ".join(aim), "error_mm": 1000 * error_m, "nearest": " ".join(nearest),
+                        "nearest_mm": 1000 * float(np.linalg.norm(went - centre[nearest])),
+                        "midpoint_mm": split}
+            env.step(action)
+    finally:
+        env.close()
+    return None
+
+
+#: How close to an item's centre a move must land to count as going for that item.
+ITEM_REACH_M = 0.04
+
+
+def wrong_move_cause(move: dict[str, Any] | None) -> str:
+    """What a :func:`first_wrong_move` says went wrong, in a few words (grounding or precision)."""
+    if move is None:
+        return "no wrong move (it went where the oracle would, and the physics failed)"
+    split = min(move["midpoint_mm"].values(), default=float("inf"))
+    if split < move["error_mm"] / 2:
+        return "split between look-alikes (the move landed near their midpoint)"
+    if move["nearest_mm"] > 1000 * ITEM_REACH_M:
+        return "went to no item (lost)"
+    if move["nearest"] != move["for"]:
+        alike = move["nearest"] in move["midpoint_mm"]
+        return "went for a look-alike" if alike else "went for another item"
+    return "imprecise (near the right item, too far to succeed)"
+
+
 def explain_rollout(policy, rollout) -> list[dict[str, Any]]:
     """:meth:`labkit.Policy.explain` at every action of a rollout, for :func:`labkit.viz.explained_rollout`."""
     return [policy.explain(rollout.observations[:t + 1], rollout.instruction) for t in range(len(rollout.actions))]
@@ -252,6 +329,19 @@ def load_failures(table: dict[str, Any], results: str | Path, row: str) -> list:
     from labkit.evaluation import Rollout
 
     return [Rollout.load(Path(results) / "failures" / name) for name in table["rows"][row]["failures"]]
+
+
+def expected_best(p: float, evaluations: int, episodes: int, trials: int = 20_000, seed: int = 0) -> float:
+    """The mean of the best of ``evaluations`` success rates, each measured on ``episodes`` episodes,
+    of a policy whose true success rate is ``p`` and never changes (simulated, ``trials`` times).
+
+    What reporting the best validation figure adds to a policy that does not improve at all.
+    """
+    if not 0.0 <= p <= 1.0 or evaluations < 1 or episodes < 1:
+        raise ValueError(f"need 0 <= p <= 1 and at least one evaluation and episode, got p={p}, "
+                         f"evaluations={evaluations}, episodes={episodes}")
+    rates = np.random.default_rng(seed).binomial(episodes, p, size=(trials, evaluations)) / episodes
+    return float(rates.max(axis=1).mean())
 
 
 def average_success(history: list[dict[str, Any]], from_epoch: int) -> float:

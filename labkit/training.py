@@ -49,9 +49,11 @@ class Recipe:
     observation_size: tuple[int, int] = (128, 256)  # what its demonstrations are rendered at (`experiment` collects it)
 
 
-#: Epochs of the fast recipe (1000 demonstrations, validated after every epoch) and of the notebook
-#: recipe (300 demonstrations, validated once, at the end).
-FAST_EPOCHS = 5
+#: Epochs of the fast recipe (1000 demonstrations, validated every 2 epochs) and of the notebook
+#: recipe (300 demonstrations, validated once, at the end). Measured on 200 fresh episodes (seeds
+#: 7,000,000+, neither validation nor test): the fast recipe's last checkpoint succeeds in 191 after
+#: 5 epochs and 198 after 8.
+FAST_EPOCHS = 8
 NOTEBOOK_EPOCHS = 8
 
 
@@ -61,7 +63,7 @@ RECIPES: dict[str, Recipe] = {
     # session 3's CPU recipe (Table 2 of labkit 0.3.0): an hour of one core per row
     "cpu": Recipe("cpu", epochs=20, image_size=(64, 128), eval_every=5),
     # the default: 1000 demonstrations at 64x128, the network sees 32x64; minutes on 2 cores
-    "fast": Recipe("fast", epochs=FAST_EPOCHS, image_size=(32, 64), eval_every=1, observation_size=(64, 128)),
+    "fast": Recipe("fast", epochs=FAST_EPOCHS, image_size=(32, 64), eval_every=2, observation_size=(64, 128)),
     # notebooks 04-06: the fast recipe on fewer demonstrations, about two minutes on 2 cores
     "notebook": Recipe("notebook", epochs=NOTEBOOK_EPOCHS, image_size=(32, 64), eval_every=NOTEBOOK_EPOCHS,
                        observation_size=(64, 128)),
@@ -173,13 +175,13 @@ def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_e
         record = _train_epoch(policy, optimizer, schedule, ds, language, recipe, epoch, seed, dev, use_bf16)
         if eval_every and (epoch % eval_every == 0 or epoch == epochs):
             record.update(_validate(policy, eval_episodes, n_distractors, {int(s) for s in ds.seeds}, dev))
-            if best is None or record["success_rate"] > best:
+            if best is None or record["success_rate"] >= best:  # a tie goes to the later, more trained one
                 best = record["success_rate"]
                 if out_dir is not None:
                     policy.save(out_dir / "best.pt", extra={"epoch": epoch, "success_rate": best, "settings": settings})
         history.append(record)
         if out_dir is not None:
-            _save_run(out_dir, policy, optimizer, schedule, settings, history, best)
+            _save_run(out_dir, policy, optimizer, schedule, settings, history, best, finished=epoch == epochs)
         bar.update(1)
         bar.set_postfix(loss=f"{record['loss']:.4f}", **({"success": record["success_rate"]} if "success_rate" in record else {}))
     bar.close()
@@ -230,10 +232,15 @@ def _validate(policy: Policy, episodes: int, n_distractors: int, exclude: set[in
 
 
 def _save_run(out_dir: Path, policy: Policy, optimizer, schedule, settings: dict[str, Any],
-              history: list[dict[str, Any]], best: float | None) -> None:
-    """``last.pt`` (weights, optimizer, schedule: a resumable state) and ``history.json``, both atomic."""
-    state = {"epoch": history[-1]["epoch"], "history": history, "best": best, "settings": settings,
-             "optimizer": optimizer.state_dict(), "schedule": schedule.state_dict()}
+              history: list[dict[str, Any]], best: float | None, finished: bool) -> None:
+    """``last.pt`` (weights, optimizer, schedule: a resumable state) and ``history.json``, both atomic.
+
+    A finished run keeps no optimizer state: nothing resumes it, and Adam's two moments would
+    triple last.pt (about 50 MB to 150 for `ours`).
+    """
+    state = {"epoch": history[-1]["epoch"], "history": history, "best": best, "settings": settings}
+    if not finished:
+        state.update(optimizer=optimizer.state_dict(), schedule=schedule.state_dict())
     policy.save(out_dir / "last.pt", extra=state)
     write_text(out_dir / "history.json",
                json.dumps({"settings": settings, "history": history, "best_success": best}, indent=1) + "\n")
@@ -251,6 +258,7 @@ def _resume(last: Path, settings: dict[str, Any], policy: Policy, optimizer, sch
                               f"use another --out folder, or delete it to start over")
     resumed = load_policy(last)
     policy.load_state_dict(resumed.state_dict())
-    optimizer.load_state_dict(extra["optimizer"])
-    schedule.load_state_dict(extra["schedule"])
+    if "optimizer" in extra:  # a finished run has none, and nothing left to train
+        optimizer.load_state_dict(extra["optimizer"])
+        schedule.load_state_dict(extra["schedule"])
     return int(extra["epoch"]), list(extra["history"]), extra["best"]

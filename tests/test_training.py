@@ -54,8 +54,14 @@ def test_interrupted_run_resumes_to_the_same_weights(demos, tmp_path, monkeypatc
     with pytest.raises(Crash):
         train("no_stacking", demos, recipe=TINY, out=tmp_path / "cut")
     monkeypatch.setattr(training, "progress", real_progress)
+    interrupted = torch.load(tmp_path / "cut" / "last.pt", weights_only=True)["extra"]
+    assert interrupted["epoch"] == 1 and "optimizer" in interrupted  # what a resume needs
     resumed = train("no_stacking", demos, recipe=TINY, out=tmp_path / "cut")
     assert [h["epoch"] for h in resumed.history] == [1, 2, 3]
+    finished = torch.load(tmp_path / "cut" / "last.pt", weights_only=True)["extra"]
+    assert "optimizer" not in finished and "schedule" not in finished  # a finished run keeps no Adam state
+    again = train("no_stacking", demos, recipe=TINY, out=tmp_path / "cut")  # nothing left: loads, trains nothing
+    assert again.history == resumed.history
     for (name, a), b in zip(whole.policy.state_dict().items(), resumed.policy.state_dict().values()):
         assert torch.equal(a, b), name
     with pytest.raises(CheckpointError, match="other settings"):
