@@ -474,3 +474,18 @@ def test_execute_notebook_stores_relative_tracebacks(tmp_path: Path) -> None:
     traceback = "\n".join(output.traceback)
     assert "labkit/checks.py" in traceback
     assert str(coursekit.PACKAGE_ROOT) not in traceback
+
+
+GRADE_PASS_LINE = re.compile(r"✓ [a-z_ 0-9]*: all [0-9]* cases pass")  # docs/instructors.md's grep
+
+
+@pytest.mark.parametrize("copy, passes", [("solutions", 3), ("notebooks", 0)])
+def test_grading_recipe_of_the_guide_counts_passed_checks(tmp_path: Path, copy: str, passes: int) -> None:
+    """docs/instructors.md grades with ``jupyter nbconvert --execute --allow-errors`` and a grep of
+    the ✓ lines: the answered notebook 01 passes its three checks, the unanswered student copy none."""
+    name = "01_build_the_env.ipynb"
+    shutil.copy(REPO / copy / name, tmp_path / name)
+    subprocess.run([sys.executable, "-m", "jupyter", "nbconvert", "--to", "notebook", "--execute", "--allow-errors",
+                    "--output", "graded.ipynb", name], cwd=tmp_path, check=True, capture_output=True,
+                   env=coursekit.notebook_env())
+    assert len(GRADE_PASS_LINE.findall((tmp_path / "graded.ipynb").read_text(encoding="utf-8"))) == passes
