@@ -62,7 +62,7 @@ def test_release_rule(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_release_rule_is_what_the_simulator_does() -> None:
-    env = lkenv.PutInEnv(image_size=checks.CHECK_IMAGE_SIZE)
+    env = lkenv.PutInEnv(image_size=checks.demos.CHECK_IMAGE_SIZE)
     try:
         obs, info = env.reset(seed=0)
         expert = oracle.Oracle(env, seed=0)
@@ -95,15 +95,15 @@ def test_to_container_frame(capsys: pytest.CaptureFixture[str]) -> None:
     fails(checks.check_to_container_frame, lambda obj, pos, quat: np.zeros(2), "shape")
     # The feedback shows the answer's numbers, not the expected ones.
     obj = np.array([0.5, -0.2, 0.0]) + [0.03, 0.0, 0.01]
-    want = lkenv.to_container_frame(obj, [0.5, -0.2, 0.0], checks._yaw_quat_xyzw(np.pi / 2))
-    assert checks._fmt(want) not in message
+    want = lkenv.to_container_frame(obj, [0.5, -0.2, 0.0], checks.env._yaw_quat_xyzw(np.pi / 2))
+    assert checks.common.fmt(want) not in message
 
 
 def test_container_quaternions_match_pybullet() -> None:
     import pybullet as p
 
-    assert np.allclose(checks._tilt_quat_xyzw(0.3, -0.2, 1.1), p.getQuaternionFromEuler([0.3, -0.2, 1.1]))
-    assert np.allclose(checks._yaw_quat_xyzw(0.7), p.getQuaternionFromEuler([0.0, 0.0, 0.7]))
+    assert np.allclose(checks.env._tilt_quat_xyzw(0.3, -0.2, 1.1), p.getQuaternionFromEuler([0.3, -0.2, 1.1]))
+    assert np.allclose(checks.env._yaw_quat_xyzw(0.7), p.getQuaternionFromEuler([0.0, 0.0, 0.7]))
 
 
 def test_rests_inside(capsys: pytest.CaptureFixture[str]) -> None:
@@ -147,7 +147,7 @@ def test_waypoint(capsys: pytest.CaptureFixture[str]) -> None:
         return oracle.waypoint(env, step)[0], 1
 
     def hard_coded(env, step):  # the numbers of the first scene, whatever the scene
-        first = checks.PlanningScene(checks.STAR, checks.PAN, (0.52, 0.17, 0.0), (0.54, -0.18, 0.0))
+        first = checks.oracle.PlanningScene(checks.common.STAR, checks.common.PAN, (0.52, 0.17, 0.0), (0.54, -0.18, 0.0))
         return oracle.waypoint(first, step)
 
     def into_the_table(env, step):  # pressed PRESS_DEPTH_M down without stopping at the table top
@@ -165,9 +165,9 @@ def test_waypoint(capsys: pytest.CaptureFixture[str]) -> None:
 
 def test_planning_scene_follows_the_env() -> None:
     """The made-up scene of check_waypoint answers like the simulator: lifted grasp, drop above the floor."""
-    scene = checks.PlanningScene(checks.STAR, checks.PAN, (0.5, 0.1, 0.0), (0.5, -0.1, 0.0))
-    assert scene.grasp_point(checks.STAR)[2] > 0.0
-    assert scene.drop_point(checks.PAN, checks.STAR)[2] > scene.drop_point(checks.PAN, checks.PAN)[2] - 1.0
+    scene = checks.oracle.PlanningScene(checks.common.STAR, checks.common.PAN, (0.5, 0.1, 0.0), (0.5, -0.1, 0.0))
+    assert scene.grasp_point(checks.common.STAR)[2] > 0.0
+    assert scene.drop_point(checks.common.PAN, checks.common.STAR)[2] > scene.drop_point(checks.common.PAN, checks.common.PAN)[2] - 1.0
     with pytest.raises(KeyError, match="not in this scene"):
         scene.grasp_point(("red", "block"))
 

@@ -1,0 +1,50 @@
+"""Checks for the notebooks' exercises: ``checks.check_release_rule(my_release_rule)``.
+
+Why this exists: an exercise is only useful if a student learns *what* is wrong with an answer.
+Each check runs the student's function on a handful of chosen inputs and compares it with labkit's
+reference implementation. When an answer is wrong, :class:`CheckFailed` names the input it got
+wrong and says what was expected *in kind* (which rule or which equation the answer broke), and,
+where a common mistake explains the result, which one. The expected value itself is never
+printed when it would give the answer away. A right answer prints one line saying how many cases
+it passed.
+
+An unanswered exercise raises ``NotImplementedError``; a check lets it through, so the notebook's
+check cell shows the exercise's hint (the cell is tagged ``raises-exception``, so the notebook runs
+on). Every check runs in milliseconds, except :func:`check_algorithm_1`, which rolls out a few
+small real episodes (about a second).
+
+One module per notebook, named after the stage it checks: notebook 01's checks are in
+``labkit/checks/env.py``, notebook 04's in ``labkit/checks/embedding.py``; what they share (the
+error, tolerances, wording) is in ``labkit/checks/common.py``. Every check is imported here, so
+``labkit.checks.check_...`` is the name a notebook uses.
+"""
+
+from labkit.checks.common import CheckFailed
+from labkit.checks.env import check_release_rule, check_to_container_frame, check_rests_inside
+from labkit.checks.oracle import check_waypoint, check_yaw_quat
+from labkit.checks.demos import HURRIED_MOVE_STEPS, check_algorithm_1, check_failure_filter
+from labkit.checks.embedding import check_aligned_input, check_normalize_pos, check_bc_loss
+from labkit.checks.stacking import check_stack_frames, check_early_fusion
+from labkit.checks.language import check_cosine_similarity, check_mean_pool
+from labkit.checks.experiment import check_success_interval, check_average_success
+
+__all__ = [
+    "CheckFailed",
+    "HURRIED_MOVE_STEPS",  # notebook 03 shows the failure filter on an arm this hurried
+    "check_release_rule",
+    "check_to_container_frame",
+    "check_rests_inside",
+    "check_waypoint",
+    "check_yaw_quat",
+    "check_failure_filter",
+    "check_algorithm_1",
+    "check_aligned_input",
+    "check_normalize_pos",
+    "check_bc_loss",
+    "check_stack_frames",
+    "check_early_fusion",
+    "check_cosine_similarity",
+    "check_mean_pool",
+    "check_success_interval",
+    "check_average_success",
+]

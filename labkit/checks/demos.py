@@ -1,0 +1,124 @@
+"""Checks of notebook 03, collecting demonstrations (`labkit.demos`): the failure filter, Algorithm 1."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from labkit.checks.common import CheckFailed, call_answer, passed
+
+__all__ = ["HURRIED_MOVE_STEPS", "check_failure_filter", "check_algorithm_1"]
+
+
+def _episode(successes: Sequence[bool], failure: str | None = None) -> tuple[list[dict], list[dict]]:
+    """Made-up actions and infos of an episode; ``successes[t]`` is info t's success flag."""
+    actions = [{"pos": np.zeros(3, np.float32), "rot": np.array([1, 0, 0, 0], np.float32), "release": int(t == 3)}
+               for t in range(len(successes) - 1)]
+    infos = [{"instruction": "put the cyan star into the pink pan", "success": bool(s), "failure": None,
+              "holding": None, "actions": t} for t, s in enumerate(successes)]
+    infos[-1]["failure"] = failure
+    return actions, infos
+
+
+def check_failure_filter(fn: Callable[[list[dict], list[dict]], str | None]) -> None:
+    """Check ``fn(actions, infos) -> None`` (keep) or a reason (drop), line 10 of Algorithm 1.
+
+    The reference is :func:`labkit.episodes.failure_reason`.
+    """
+    from labkit.episodes import failure_reason
+
+    cases = [
+        ("a clean success: four actions, the last observation passes f_eval",
+         _episode([False, False, False, False, True]), "keep"),
+        ("an episode whose object missed the container (f_eval = 0 at the end)",
+         _episode([False] * 5), "f_eval judges the last observation of a trajectory"),
+        ("an episode in which the object left the table",
+         _episode([False] * 5, failure="the cyan star left the table"), "such a trajectory is not a success"),
+        ("an episode that passed f_eval in the middle but not at the end",
+         _episode([False, False, True, False, False]), "f_eval judges the last observation of a trajectory"),
+        ("an episode that ended in success after three actions",
+         _episode([False, False, False, True]),
+         "Algorithm 1 keeps only whole demonstrations of the oracle's four actions"),
+    ]
+    for situation, (actions, infos), why in cases:
+        got = call_answer("your failure filter", fn, actions, infos, on=f"for {situation}")
+        want = failure_reason(actions, infos)
+        if got is not None and not (isinstance(got, str) and got):
+            raise CheckFailed(f"your failure filter returned {got!r} for {situation}; return None to keep "
+                              "an episode, or a short reason (a non-empty string) to drop it")
+        if (got is None) != (want is None):
+            verdict = "kept" if got is None else f"dropped ({got!r})"
+            raise CheckFailed(f"your failure filter {verdict} {situation}; "
+                              + ("keep it: it is a successful demonstration." if want is None else f"{why}."))
+    return passed("failure filter", len(cases))
+
+
+#: Physics steps per move of the arm in :func:`check_algorithm_1`: too few for the oracle to
+#: finish every move, so that some attempts fail (at 480, the default, none of them do).
+HURRIED_MOVE_STEPS = 90
+#: The smallest image the env renders; the check only compares the episodes.
+CHECK_IMAGE_SIZE = (16, 32)
+
+
+def check_algorithm_1(fn: Callable[..., tuple[list, list]]) -> None:
+    """Check ``fn(env, n, seed) -> (kept, failed)`` against labkit's Algorithm 1 on a hurried arm.
+
+    The arm gets :data:`HURRIED_MOVE_STEPS` physics steps per move, so some attempts fail and the
+    answer must drop them. The reference is :func:`labkit.demos.algorithm_1`.
+    """
+    from labkit.demos import algorithm_1, episode_seed
+    from labkit.env import PutInEnv
+    from labkit.oracle import run_episode
+
+    env = PutInEnv(image_size=CHECK_IMAGE_SIZE, move_step_budget=HURRIED_MOVE_STEPS)
+    try:
+        for n, seed in ((3, 0), (2, 3)):
+            want_kept, want_failed = algorithm_1(env, n, seed=seed)
+            if not want_failed:
+                raise RuntimeError("check_algorithm_1's scenario has no failed attempt any more: "
+                                   "labkit changed; pick HURRIED_MOVE_STEPS or the seeds again")
+            on = (f"n={n}, seed={seed}, with an arm given {HURRIED_MOVE_STEPS} physics steps per move "
+                  f"(attempts {want_failed} fail)")
+            result = call_answer("algorithm_1", fn, env, n, seed=seed, on=f"for {on}")
+            try:
+                kept, failed = result
+                attempts = [int(k[0]) for k in kept]
+                failed = [int(k) for k in failed]
+            except (TypeError, ValueError, IndexError):
+                raise CheckFailed(f"algorithm_1 returned {type(result).__name__} for {on}; return (kept, failed): "
+                                  "kept a list of (attempt, observations, actions), failed a list of attempt "
+                                  "indices") from None
+            reference = {k: (o, a) for k, o, a in want_kept}
+            for entry in kept:
+                try:
+                    k, observations, actions = entry
+                except (TypeError, ValueError):
+                    raise CheckFailed(f"algorithm_1 kept {type(entry).__name__} entries for {on}; each is "
+                                      "(attempt, observations, actions)") from None
+                k = int(k)
+                if k not in reference:
+                    want_obs, want_actions, _ = run_episode(env, seed=episode_seed(seed, k))
+                    reference[k] = (want_obs, want_actions)
+                want_obs, want_actions = reference[k]
+                same = (len(actions) == len(want_actions) and len(observations) == len(want_obs)
+                        and all(np.array_equal(a["pos"], b["pos"]) for a, b in zip(actions, want_actions))
+                        and all(np.array_equal(o["rgb_top"], b["rgb_top"]) for o, b in zip(observations, want_obs)))
+                if not same:
+                    raise CheckFailed(f"attempt {k} kept by algorithm_1 for {on} is not the oracle's episode of "
+                                      "that attempt: roll attempt k out with oracle.run_episode(env, "
+                                      "seed=demos.episode_seed(seed, k)) and keep its observations and actions")
+            wrongly_kept = sorted(set(attempts) & set(want_failed))
+            if wrongly_kept:
+                raise CheckFailed(f"algorithm_1 kept attempt(s) {wrongly_kept} for {on}, which f_eval "
+                                  "rejects; only trajectories that pass the failure filter enter the dataset")
+            if len(attempts) != n:
+                raise CheckFailed(f"algorithm_1 kept {len(attempts)} trajectories for {on}; it runs until "
+                                  "it has n successful ones")
+            if attempts != [k for k, _, _ in want_kept] or failed != want_failed:
+                raise CheckFailed(f"algorithm_1 kept attempts {attempts} and counted {failed} as failed for "
+                                  f"{on}; attempts k = 0, 1, 2, … are tried in order, the first n successful "
+                                  "ones are kept, and every failed attempt before the last kept one is counted")
+    finally:
+        env.close()
+    return passed("algorithm_1", 2)

@@ -1,0 +1,173 @@
+"""Checks of notebook 04, object embeddings (`labkit.embedding`, `labkit.policy`): the aligned input, workspace units, the loss of equations (1)-(3)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from labkit.checks.common import CheckFailed, TENSOR_ATOL, call_answer, passed, fmt
+
+__all__ = ["check_aligned_input", "check_normalize_pos", "check_bc_loss"]
+
+
+def check_aligned_input(fn: Callable[..., Any]) -> None:
+    """Check ``fn(rgb, masks, table) -> F = [I; M']`` on small made-up images, with and without a table.
+
+    The reference is :func:`labkit.embedding.aligned_input`.
+    """
+    import torch
+
+    from labkit.embedding import ObjectEmbedding, aligned_input
+
+    generator = torch.Generator().manual_seed(0)
+    torch_state = torch.random.get_rng_state()
+    torch.manual_seed(0)
+    table = ObjectEmbedding(num_ids=5, dim=3)
+    torch.random.set_rng_state(torch_state)  # the student's own random numbers stay as they were
+    height, width = 2, 3  # unequal, so that swapped axes show
+    # (the input in words, RGB shape without the channel axis)
+    shapes = [("a batch of 2 images, (B, H, W, 3)", (2, height, width)),
+              ("a batch of 2 stacks of 4 frames, (B, n, H, W, 3)", (2, 4, height, width))]
+    cases = 0
+    for what, lead in shapes:
+        rgb = torch.randint(0, 256, (*lead, 3), dtype=torch.uint8, generator=generator)
+        masks = torch.randint(0, 5, lead, dtype=torch.uint8, generator=generator)
+        for with_table in (True, False):
+            name = f"{what} {'with' if with_table else 'without'} an embedding table (D = 3)"
+            with torch.no_grad():
+                got = call_answer("aligned_input", fn, rgb.clone(), masks.clone() if with_table else None,
+                            table if with_table else None, on=f"for {name}")
+                want = aligned_input(rgb, masks if with_table else None, table if with_table else None)
+            if not isinstance(got, torch.Tensor):
+                raise CheckFailed(f"aligned_input returned {type(got).__name__} for {name}; return a tensor")
+            if not got.dtype.is_floating_point:
+                raise CheckFailed(f"aligned_input returned dtype {got.dtype} for {name}; F holds floats "
+                                  "(the RGB part scaled to [0, 1])")
+            if tuple(got.shape) != tuple(want.shape):
+                expected = "(..., 3 + D, H, W)" if with_table else "(..., 3, H, W)"
+                raise CheckFailed(f"aligned_input returned shape {tuple(got.shape)} for {name} of shape "
+                                  f"{tuple(rgb.shape)}; F is {expected}: every leading axis kept, the channels "
+                                  "moved in front of H and W")
+            if torch.allclose(got.float(), want, atol=TENSOR_ATOL):
+                cases += 1
+                continue
+            image, want_image = got[..., :3, :, :].float(), want[..., :3, :, :]
+            if with_table and torch.allclose(got[..., -3:, :, :].float(), want_image, atol=TENSOR_ATOL):
+                mistake = "the embedding channels come first; F = [I; M'] puts the 3 RGB channels first"
+            elif torch.allclose(image, want_image * 255.0, atol=1e-3):
+                mistake = f"its RGB channels go up to {float(image.max()):.0f}: scale the uint8 image to [0, 1]"
+            elif not torch.allclose(image, want[..., :3, :, :], atol=TENSOR_ATOL):
+                mistake = ("its RGB channels hold other numbers than the image's: move the channel axis "
+                           "(the last) in front of H and W without mixing pixels up")
+            else:
+                mistake = "its embedding channels are not the table's vectors of the mask's ids"
+            raise CheckFailed(f"aligned_input is wrong for {name}: {mistake}.")
+    return passed("aligned_input", cases)
+
+
+def check_normalize_pos(fn: Callable[[Any], Any]) -> None:
+    """Check ``fn(pos_m) -> workspace units``: each workspace axis [low, high] mapped onto [-1, 1].
+
+    The reference is :func:`labkit.policy.normalize_pos`.
+    """
+    import torch
+
+    from labkit.env import WORKSPACE_M
+    from labkit.policy import normalize_pos
+
+    low, high = WORKSPACE_M[:, 0], WORKSPACE_M[:, 1]
+    generator = torch.Generator().manual_seed(1)
+    span = torch.tensor(high - low, dtype=torch.float32)
+    cases = [
+        ("the workspace's low corner", torch.tensor(low, dtype=torch.float32)),
+        ("the workspace's high corner", torch.tensor(high, dtype=torch.float32)),
+        ("the workspace's centre", torch.tensor((low + high) / 2, dtype=torch.float32)),
+        ("a batch of 5 positions, shape (5, 3)",
+         torch.tensor(low, dtype=torch.float32) + torch.rand(5, 3, generator=generator) * span),
+    ]
+    for where, pos in cases:
+        on = f"{where} {fmt(pos) if pos.dim() == 1 else ''}".strip()
+        got = call_answer("normalize_pos", fn, pos.clone(), on=f"for {on}")
+        want = normalize_pos(pos)
+        if not isinstance(got, torch.Tensor) or tuple(got.shape) != tuple(pos.shape):
+            shape = tuple(got.shape) if isinstance(got, torch.Tensor) else type(got).__name__
+            raise CheckFailed(f"normalize_pos returned {shape} for {on}; return a tensor of the input's "
+                              "shape, one number per coordinate")
+        if torch.allclose(got.float(), want, atol=TENSOR_ATOL):
+            continue
+        if torch.allclose(got.float(), (want + 1) / 2, atol=TENSOR_ATOL):
+            mistake = "it maps the workspace onto [0, 1]; the units run from -1 to 1"
+        else:
+            mistake = (f"each axis's low end {fmt(low)} m must map to -1 and its high end {fmt(high)} m "
+                       "to 1, linearly in between")
+        raise CheckFailed(f"normalize_pos returned {fmt(got)} for {on}: {mistake}.")
+    return passed("normalize_pos", len(cases))
+
+
+def check_bc_loss(fn: Callable[..., Any]) -> None:
+    """Check ``fn(pred, target, weights) -> (total, {"pos", "rot", "release"})``, equations (1)–(3).
+
+    The reference is :func:`labkit.policy.bc_loss`.
+    """
+    import torch
+
+    from labkit.policy import bc_loss
+
+    generator = torch.Generator().manual_seed(2)
+    batch = 5
+
+    def draw(*shape: int) -> torch.Tensor:
+        return torch.randn(*shape, generator=generator)
+
+    target = {"pos": draw(batch, 3), "rot": draw(batch, 4), "release": (draw(batch) > 0).float()}
+    pred = {"pos": draw(batch, 3), "rot": draw(batch, 4), "release": draw(batch)}
+    column = dict(target, release=target["release"].reshape(batch, 1))  # as a DemoDataset batch holds it
+    cases = [("a batch of 5, equal weights", pred, target, (1.0, 1.0, 1.0)),
+             ("a batch of 5, weights (2, 0.5, 3)", pred, target, (2.0, 0.5, 3.0)),
+             ("a batch of 5 whose target release has shape (5, 1) and prediction shape (5,)",
+              pred, column, (1.0, 1.0, 1.0))]
+    equation = {"pos": "(1): the mean over x, y, z of the squared differences (the 1/3)",
+                "rot": "(2): the mean over the 4 quaternion numbers of the squared differences (the 1/4)",
+                "release": "(3): the squared difference of the release flags"}
+    for situation, p, t, weights in cases:
+        p = {k: v.clone().requires_grad_(True) for k, v in p.items()}
+        result = call_answer("bc_loss", fn, p, {k: v.clone() for k, v in t.items()}, weights, on=f"for {situation}")
+        want_total, want_terms = bc_loss({k: v.detach() for k, v in p.items()}, t, weights)
+        try:
+            total, terms = result
+            got_terms = {key: terms[key] for key in ("pos", "rot", "release")}
+        except (TypeError, ValueError, KeyError):
+            raise CheckFailed(f"bc_loss returned {type(result).__name__} for {situation}; return (total, terms) "
+                              "with terms a dict of the 'pos', 'rot' and 'release' losses") from None
+        for key, got in got_terms.items():
+            got = torch.as_tensor(got).detach().float()
+            want = want_terms[key]
+            if got.numel() != 1:
+                raise CheckFailed(f"the {key} term of bc_loss for {situation} has shape {tuple(got.shape)}; "
+                                  "each term is one number, averaged over the batch")
+            if torch.allclose(got.reshape(()), want, atol=TENSOR_ATOL):
+                continue
+            width = {"pos": 3, "rot": 4, "release": 1}[key]
+            ratio = float(got.reshape(())) / float(want)
+            if width > 1 and abs(ratio - width) < 1e-4:
+                mistake = f"it sums the {width} squared differences instead of averaging them"
+            elif abs(ratio - batch) < 1e-4:
+                mistake = "it sums over the batch instead of averaging"
+            elif abs(float(got.reshape(())) ** 2 - float(want)) < TENSOR_ATOL:
+                mistake = "it takes a square root: the L2 loss here is the squared error itself"
+            elif key == "release" and t["release"].dim() == 2:
+                mistake = ("a (5, 1) target minus a (5,) prediction broadcasts to (5, 5): flatten both "
+                           "release tensors first")
+            else:
+                mistake = "it is not what the equation says"
+            raise CheckFailed(f"the {key} term of bc_loss for {situation} is wrong: {mistake}. Equation "
+                              f"{equation[key]}, averaged over the batch.")
+        total = torch.as_tensor(total)
+        if total.numel() != 1 or not torch.allclose(total.detach().float().reshape(()), want_total, atol=TENSOR_ATOL):
+            raise CheckFailed(f"bc_loss's total for {situation} is wrong although its three terms are right: "
+                              "the loss is the weighted sum w_pos·L_pos + w_rot·L_rot + w_release·L_release")
+        if not total.requires_grad:
+            raise CheckFailed(f"bc_loss's total for {situation} carries no gradient: compute it with torch "
+                              "operations on the prediction (no .item(), no numpy), so training can "
+                              "backpropagate through it")
+    return passed("bc_loss", len(cases))

@@ -1,0 +1,152 @@
+"""Checks of notebook 01, the simulator (`labkit.env`): the release rule, the container frame, resting inside."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from labkit.catalog import Item
+from labkit.checks.common import CheckFailed, STAR, PAN, call_answer, passed, fmt, close, item_text
+
+__all__ = ["check_release_rule", "check_to_container_frame", "check_rests_inside"]
+
+
+def check_release_rule(fn: Callable[[int, Item | None, Item | None], Item | None]) -> None:
+    """Check ``fn(release, held, touched) -> held after the action`` against the suction cup's rule.
+
+    The reference is :func:`labkit.env.release_rule`.
+    """
+    from labkit.env import release_rule
+
+    # (release, held, touched, the situation in words, why the cup behaves so)
+    cases = [
+        (0, None, None, "the cup is on and the tip moves through the air",
+         "with nothing to touch the cup has nothing to grip"),
+        (0, None, STAR, "the cup is on and the tip presses onto the star",
+         "with release=0 the cup grips the first item the tip touches"),
+        (0, STAR, None, "the cup is on, holding the star, moving through the air",
+         "with release=0 the cup keeps what it holds"),
+        (0, STAR, PAN, "the cup is on, holding the star, and the tip bumps the pan",
+         "a cup that holds something keeps it: it never swaps one item for another"),
+        (1, STAR, None, "release=1 while holding the star",
+         "release=1 turns the cup off, so it drops what it holds"),
+        (1, STAR, PAN, "release=1 while holding the star, over the pan",
+         "release=1 turns the cup off, so it drops what it holds"),
+        (1, None, STAR, "release=1 and the tip touches the star",
+         "with release=1 the cup is off for the whole move, so it cannot grip"),
+    ]
+    for release, held, touched, situation, why in cases:
+        got = call_answer("your release rule", fn, release, held, touched,
+                    on=f"for release={release}, held={held!r}, touched={touched!r}")
+        if got is not None:
+            if not (isinstance(got, (tuple, list)) and len(got) == 2 and all(isinstance(w, str) for w in got)):
+                raise CheckFailed(f"your release rule returned {got!r} when {situation}; return an item "
+                                  "as a (color, shape) tuple, or None for an empty cup")
+            got = tuple(got)
+        if got != release_rule(release, held, touched):
+            raise CheckFailed(
+                f"your release rule says the cup holds {item_text(got)} after an action where {situation} "
+                f"(release={release}, held={held!r}, touched={touched!r}); {why}."
+            )
+    return passed("release rule", len(cases))
+
+
+def _yaw_quat_xyzw(yaw_rad: float) -> np.ndarray:
+    return np.array([0.0, 0.0, np.sin(yaw_rad / 2.0), np.cos(yaw_rad / 2.0)])
+
+
+def _tilt_quat_xyzw(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
+    """Quaternion of extrinsic x-y-z Euler angles (PyBullet's getQuaternionFromEuler), numpy only."""
+    cr, sr = np.cos(roll_rad / 2), np.sin(roll_rad / 2)
+    cp, sp = np.cos(pitch_rad / 2), np.sin(pitch_rad / 2)
+    cy, sy = np.cos(yaw_rad / 2), np.sin(yaw_rad / 2)
+    return np.array([sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+                     cr * cp * sy - sr * sp * cy, cr * cp * cy + sr * sp * sy])
+
+
+def check_to_container_frame(fn: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]) -> None:
+    """Check ``fn(obj_pos, container_pos, container_quat) -> position in the container's frame``.
+
+    The reference is :func:`labkit.env.to_container_frame`.
+    """
+    from labkit.env import to_container_frame
+    from labkit.kinematics import quat_to_matrix
+
+    container = np.array([0.5, -0.2, 0.0])
+    # (container orientation in words, its quaternion (x, y, z, w), the object's offset in world axes)
+    cases = [
+        ("not turned", np.array([0.0, 0.0, 0.0, 1.0]), np.array([0.03, 0.02, 0.01])),
+        ("turned 90 degrees about the vertical", _yaw_quat_xyzw(np.pi / 2), np.array([0.03, 0.0, 0.01])),
+        ("turned -35 degrees about the vertical", _yaw_quat_xyzw(-0.61), np.array([0.02, -0.04, 0.005])),
+        ("tilted and turned", _tilt_quat_xyzw(0.3, -0.2, 1.1), np.array([-0.01, 0.025, 0.02])),
+    ]
+    for orientation, quat, offset in cases:
+        obj = container + offset
+        on = (f"object at {fmt(obj)}, container at {fmt(container)}, {orientation} "
+              f"(quaternion {fmt(quat)})")
+        got = call_answer("to_container_frame", fn, obj.copy(), container.copy(), quat.copy(), on=on)
+        want = to_container_frame(obj, container, quat)
+        if np.asarray(got).shape != (3,):
+            raise CheckFailed(f"to_container_frame returned shape {np.asarray(got).shape} for the {on}; "
+                              "return the 3 numbers x, y, z of the object's position in the container's frame")
+        if close(got, want):
+            continue
+        rot = quat_to_matrix(quat)
+        if close(got, offset):
+            mistake = ("that is the world offset, not yet turned into the container's axes; its frame "
+                       "turns with it")
+        elif close(got, rot @ offset):
+            mistake = ("you turned the offset by the container's rotation R; going *into* the container's "
+                       "frame undoes that rotation, so use R's inverse (for a rotation, its transpose)")
+        elif close(got, -want):
+            mistake = "the offset points from the object to the container: subtract the container's position"
+        elif close(got, rot.T @ obj - container) or close(got, rot.T @ obj):
+            mistake = "turn the offset (object minus container), not the object's world position"
+        else:
+            mistake = ("it is not the object's position seen from the container (x, y along its sides, "
+                       "z up from its base)")
+        raise CheckFailed(f"to_container_frame returned {fmt(got)} for the {on}: {mistake}.")
+    return passed("to_container_frame", len(cases))
+
+
+def check_rests_inside(fn: Callable[..., bool]) -> None:
+    """Check ``fn(local_pos, inner_half_extent_m, floor_m, z_tolerance_m=...) -> bool``.
+
+    The reference is :func:`labkit.env.rests_inside`.
+    """
+    from labkit.env import INSIDE_Z_TOLERANCE_M, rests_inside
+
+    half = (0.05, 0.03)
+    floor = 0.01
+    tol = INSIDE_Z_TOLERANCE_M
+    inside = "it lies over the inner region (|x| <= h_x and |y| <= h_y) at floor height, so it is inside"
+    beyond = "a point counts as inside only over the inner region, |x| <= h_x and |y| <= h_y"
+    near = "it is within z_tolerance_m of the floor, which counts as resting on it"
+    off = "a point counts as inside only within z_tolerance_m of the floor, above or below it"
+    # (local point, z tolerance or None for the default, the point in words, the rule it tests)
+    cases = [
+        ((0.0, 0.0, floor), None, "the middle of the floor", inside),
+        ((0.049, -0.029, floor), None, "a corner just inside the inner region", inside),
+        ((-0.04, 0.02, floor), None, "a point on the negative x side of the floor", inside),
+        ((0.051, 0.0, floor), None, "a point just beyond the inner region along +x", beyond),
+        ((-0.051, 0.0, floor), None, "a point just beyond the inner region along -x", beyond),
+        ((0.0, -0.031, floor), None, "a point just beyond the inner region along -y", beyond),
+        ((0.0, 0.0, floor + 0.8 * tol), None, "a point a little above the floor", near),
+        ((0.0, 0.0, floor + 1.2 * tol), None, "a point hovering above the floor", off),
+        ((0.0, 0.0, floor - 1.2 * tol), None, "a point sunk below the floor", off),
+        ((0.0, 0.0, floor + 0.01), 0.005, "a point 1 cm above the floor with a tighter z_tolerance_m",
+         "use the z_tolerance_m you are given"),
+    ]
+    for local, z_tol, where, rule in cases:
+        kwargs = {} if z_tol is None else {"z_tolerance_m": z_tol}
+        on = (f"local_pos={fmt(local)}, inner_half_extent_m={half}, floor_m={floor}"
+              + (f", z_tolerance_m={z_tol}" if z_tol is not None else ""))
+        got = call_answer("rests_inside", fn, np.array(local), half, floor, on=on, **kwargs)
+        if not isinstance(got, (bool, np.bool_)):
+            raise CheckFailed(f"rests_inside returned {type(got).__name__} {got!r} for {where} ({on}); "
+                              "return True or False")
+        want = rests_inside(np.array(local), half, floor, z_tol if z_tol is not None else tol)
+        if bool(got) != want:
+            raise CheckFailed(f"rests_inside returned {bool(got)} for {where} ({on}); {rule}.")
+    return passed("rests_inside", len(cases))

@@ -1,0 +1,76 @@
+"""Checks of notebook 07, the full experiment (`labkit.evaluation`, `labkit.experiment`): the Wilson interval, best vs average."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from labkit.checks.common import CheckFailed, ATOL, call_answer, passed, close
+
+__all__ = ["check_success_interval", "check_average_success"]
+
+
+def check_success_interval(fn: Callable[[int, int], tuple[float, float]]) -> None:
+    """Check ``fn(successes, episodes) -> (low, high)``: the Wilson score 95 % interval of a success rate.
+
+    The reference is :func:`labkit.evaluation.success_interval`.
+    """
+    from labkit.evaluation import Z_95, success_interval
+
+    cases = [(85, 100), (50, 100), (0, 100), (100, 100), (3, 40), (1, 1)]
+    for k, n in cases:
+        on = f"{k}/{n} successes"
+        got = call_answer("success_interval", fn, k, n, on=f"for {on}")
+        want = success_interval(k, n)
+        try:
+            low, high = (float(v) for v in got)
+        except (TypeError, ValueError):
+            raise CheckFailed(f"success_interval returned {got!r} for {on}; return two numbers (low, high)") from None
+        if close((low, high), want, atol=1e-4):
+            continue
+        p = k / n
+        wald = (p - Z_95 * np.sqrt(p * (1 - p) / n), p + Z_95 * np.sqrt(p * (1 - p) / n))
+        if close((low, high), wald, atol=1e-4) or close((low, high), np.clip(wald, 0, 1), atol=1e-4):
+            mistake = ("that is the normal (Wald) interval p ± z·sqrt(p(1-p)/n); use Wilson's, whose centre is "
+                       "pulled towards 1/2 and which does not collapse at 0/n or n/n")
+        elif close((low, high), (100 * want[0], 100 * want[1]), atol=1e-2):
+            mistake = "it is in percent; return fractions between 0 and 1"
+        elif low > high:
+            mistake = "low is above high"
+        elif low < 0 or high > 1:
+            mistake = "a success rate's interval must stay inside [0, 1]"
+        else:
+            mistake = "the Wilson centre is (p + z²/2n)/(1 + z²/n), the half-width z·sqrt(p(1-p)/n + z²/4n²)/(1 + z²/n)"
+        raise CheckFailed(f"success_interval returned ({low:.4f}, {high:.4f}) for {on}: {mistake}.")
+    return passed("success_interval", len(cases))
+
+
+def check_average_success(fn: Callable[[list[dict], int], float]) -> None:
+    """Check ``fn(history, from_epoch) -> float``: mean validation success of the evaluations at epochs >= from_epoch.
+
+    A training history has one record per epoch; only some carry a ``success_rate`` (every k epochs).
+    """
+    history = [{"epoch": e, "loss": 1.0 / e} for e in range(1, 21)]
+    for record, rate in zip(history[4::5], (0.2, 0.5, 0.75, 0.9)):
+        record["success_rate"] = rate
+    cases = [(1, (0.2 + 0.5 + 0.75 + 0.9) / 4), (10, (0.5 + 0.75 + 0.9) / 3), (11, (0.75 + 0.9) / 2), (20, 0.9)]
+    for from_epoch, want in cases:
+        on = f"from epoch {from_epoch} of a 20-epoch history evaluated every 5 epochs"
+        got = call_answer("average_success", fn, [dict(h) for h in history], from_epoch, on=f"for {on}")
+        try:
+            got = float(got)
+        except (TypeError, ValueError):
+            raise CheckFailed(f"average_success returned {got!r} {on}; return one number") from None
+        if abs(got - want) < ATOL:
+            continue
+        evaluated = [h for h in history if "success_rate" in h]
+        strict = [h["success_rate"] for h in evaluated if h["epoch"] > from_epoch]
+        if strict and abs(got - np.mean(strict)) < ATOL:
+            mistake = f"it leaves out the evaluation at epoch {from_epoch} itself; 'from' includes it"
+        elif abs(got - np.mean([h.get("success_rate", 0.0) for h in history if h["epoch"] >= from_epoch])) < ATOL:
+            mistake = "it counts epochs without an evaluation as 0 % success; average only the evaluated ones"
+        else:
+            mistake = "average the success_rate of the records that have one, at epochs from from_epoch on"
+        raise CheckFailed(f"average_success returned {got:.4f} {on}: {mistake}.")
+    return passed("average_success", len(cases))

@@ -1,0 +1,145 @@
+"""Checks of notebook 06, language conditioning (`labkit.language`): mean pooling, cosine similarity."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from labkit.checks.common import CheckFailed, TENSOR_ATOL, call_answer, passed
+
+__all__ = ["check_cosine_similarity", "check_mean_pool"]
+
+
+def _as_tensor(got: Any) -> Any:
+    """A student's answer as a float tensor, or None when it is not a tensor or an array."""
+    import torch
+
+    if isinstance(got, torch.Tensor):
+        return got.detach().float()
+    if isinstance(got, np.ndarray):
+        return torch.from_numpy(got).float()
+    return None
+
+
+def check_cosine_similarity(fn: Callable[[Any, Any], Any]) -> None:
+    """Check ``fn(a, b) -> (n, m)`` cosines between the rows of ``a`` (n, d) and of ``b`` (m, d).
+
+    The reference is :func:`labkit.language.cosine_similarity`.
+    """
+    import torch
+
+    from labkit.language import cosine_similarity
+
+    generator = torch.Generator().manual_seed(6)
+
+    def rows(n: int, d: int, scale: float) -> torch.Tensor:
+        return torch.randn(n, d, generator=generator) * scale
+
+    a1 = rows(1, 5, 3.0)
+    # (the input in words, a, b); the square b comes first, so a missing transpose shows as such
+    cases = [
+        ("a of shape (2, 3) and b of shape (3, 3)", rows(2, 3, 2.0), rows(3, 3, 0.5)),
+        ("a of shape (3, 4) and b of shape (2, 4)", rows(3, 4, 4.0), rows(2, 4, 1.5)),
+        ("a of shape (1, 5) and b of shape (3, 5) whose row 1 is 10·a and row 2 is -a",
+         a1, torch.cat([rows(1, 5, 1.0), 10.0 * a1, -a1])),
+    ]
+    for what, a, b in cases:
+        got_raw = call_answer("cosine_similarity", fn, a.clone(), b.clone(), on=f"for {what}")
+        want = cosine_similarity(a, b)
+        got = _as_tensor(got_raw)
+        if got is None:
+            raise CheckFailed(f"cosine_similarity returned {type(got_raw).__name__} for {what}; return a tensor")
+        if tuple(got.shape) != tuple(want.shape):
+            if tuple(got.shape) == tuple(want.T.shape):
+                mistake = "rows and columns are swapped: entry (i, j) is row i of a against row j of b"
+            else:
+                mistake = "the result has one row per row of a and one column per row of b, (n, m)"
+            raise CheckFailed(f"cosine_similarity returned shape {tuple(got.shape)} for {what}: {mistake}.")
+        if torch.allclose(got, want, atol=TENSOR_ATOL):
+            continue
+
+        def unit(x: torch.Tensor, dim: int) -> torch.Tensor:
+            return x / x.norm(dim=dim, keepdim=True)
+
+        if torch.allclose(got, a @ b.T, atol=1e-4):
+            mistake = (f"these are plain dot products u·v (yours reach {float(got.abs().max()):.2f}): divide each "
+                       "vector by its length, ‖u‖ ‖v‖, so that a cosine lies in [-1, 1]")
+        elif torch.allclose(got, unit(a, 0) @ unit(b, 0).T, atol=1e-4):
+            mistake = ("it divides each column by its norm (dim=0); a vector is a row here, so take each row's "
+                       "norm, over the last axis (dim=-1)")
+        elif b.shape[0] == b.shape[1] and torch.allclose(got, unit(a, -1) @ unit(b, -1), atol=1e-4):
+            mistake = ("it multiplies by b, not by its transpose: entry (i, j) is the dot product of row i of a "
+                       "and row j of b, so a @ b.T")
+        elif torch.allclose(got, unit(a, -1) @ b.T, atol=1e-4) or torch.allclose(got, a @ unit(b, -1).T, atol=1e-4):
+            mistake = "only one of a and b is normalised; the cosine divides by both lengths"
+        else:
+            mistake = "it is not u·v / (‖u‖ ‖v‖) for each row u of a and row v of b"
+        raise CheckFailed(f"cosine_similarity is wrong for {what}: {mistake}.")
+    return passed("cosine_similarity", len(cases))
+
+
+def check_mean_pool(fn: Callable[[Any, Any], Any]) -> None:
+    """Check ``fn(token_vectors, attention_mask) -> (B, d)``: each text's mean over its real tokens.
+
+    ``token_vectors`` is (B, T, d) float, ``attention_mask`` (B, T) integers, 1 for a real token and 0
+    for padding, as the tokenizer gives them. The reference is :func:`labkit.language.mean_pool`.
+    """
+    import torch
+
+    from labkit.language import mean_pool
+
+    generator = torch.Generator().manual_seed(66)
+
+    def batch(lengths: Sequence[int], d: int) -> tuple[torch.Tensor, torch.Tensor]:
+        t = max(lengths)
+        vectors = torch.randn(len(lengths), t, d, generator=generator)
+        mask = torch.tensor([[1] * n + [0] * (t - n) for n in lengths], dtype=torch.int64)
+        vectors = vectors + 5.0 * (1 - mask).unsqueeze(-1)  # padding vectors are not zero in a transformer either
+        return vectors, mask
+
+    # (the input in words, token lengths, d)
+    cases = [
+        ("one text of 3 tokens, no padding (B, T, d) = (1, 3, 4)", (3,), 4),
+        ("two texts of 5 and 3 tokens, the second padded to T = 5, d = 6", (5, 3), 6),
+        ("three texts of 2, 4 and 3 tokens, padded to T = 4, d = 4", (2, 4, 3), 4),
+    ]
+    for what, lengths, d in cases:
+        vectors, mask = batch(lengths, d)
+        try:
+            got_raw = call_answer("mean_pool", fn, vectors.clone(), mask.clone(), on=f"for {what}")
+        except CheckFailed as failed:
+            if "must match the size" not in str(failed):
+                raise
+            raise CheckFailed(f"{failed}; the number of real tokens per text, (B,), divides (B, d) vectors only "
+                              "with its axis kept: sum(dim=1, keepdim=True)") from failed.__cause__
+        want = mean_pool(vectors, mask)
+        got = _as_tensor(got_raw)
+        if got is None:
+            raise CheckFailed(f"mean_pool returned {type(got_raw).__name__} for {what}; return a tensor")
+        m = mask.unsqueeze(-1).float()
+        if tuple(got.shape) != tuple(want.shape):
+            if tuple(got.shape) == tuple(mask.shape):
+                mistake = ("it averages over the vector axis (d); average over the token axis (dim 1), so each "
+                           "text keeps a d-dimensional vector")
+            else:
+                mistake = "the result is one d-dimensional vector per text, (B, d): average over the token axis (dim 1)"
+            raise CheckFailed(f"mean_pool returned shape {tuple(got.shape)} for {what}: {mistake}.")
+        if torch.allclose(got, want, atol=TENSOR_ATOL):
+            continue
+        if torch.allclose(got, vectors.mean(dim=1), atol=1e-4):
+            mistake = ("the padding tokens are included: their vectors are not zero, so multiply by the mask "
+                       "before summing, m_t·h_t")
+        elif torch.allclose(got, (vectors * m).sum(dim=1) / vectors.shape[1], atol=1e-4):
+            mistake = ("it divides by T, the padded length, so a text in a batch with longer ones shrinks; divide "
+                       "by its number of real tokens, Σ_t m_t")
+        elif torch.allclose(got, (vectors * m).sum(dim=1), atol=1e-4):
+            mistake = "it is the sum over the real tokens; divide by their number, Σ_t m_t"
+        elif got.shape[1] == vectors.shape[1] and torch.allclose(
+                got, (vectors * m).sum(dim=2) / m.sum(dim=1), atol=1e-4):
+            mistake = "it sums over the vector axis (d); the mean runs over the token axis (dim 1)"
+        else:
+            mistake = "it is not Σ_t m_t h_t / Σ_t m_t, the mean of each text's real token vectors"
+        raise CheckFailed(f"mean_pool is wrong for {what}: {mistake}.")
+    return passed("mean_pool", len(cases))

@@ -1,0 +1,79 @@
+"""Checks of notebook 05, frame stacking (`labkit.stacking`): the stack of frames, early fusion."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from labkit.checks.common import CheckFailed, call_answer, passed
+
+__all__ = ["check_stack_frames", "check_early_fusion"]
+
+
+def check_stack_frames(fn: Callable[[Sequence[Any], int], list[Any]]) -> None:
+    """Check ``fn(history, n) -> the last n entries, oldest first, the first repeated where fewer exist``.
+
+    The reference is :func:`labkit.stacking.stack_frames`.
+    """
+    from labkit.stacking import stack_frames
+
+    cases = 0
+    for n in (4, 1, 3):
+        for length in range(1, 7):
+            history = [f"o{t}" for t in range(length)]
+            on = f"history of {length} observation(s) {history} and n={n}"
+            got = call_answer("stack_frames", fn, list(history), n, on=f"for a {on}")
+            want = stack_frames(history, n)
+            got = list(got) if isinstance(got, (list, tuple)) else got
+            if got == want:
+                cases += 1
+                continue
+            if not isinstance(got, list):
+                mistake = f"it returned {type(got).__name__}; return a list of n entries of history"
+            elif len(got) != n:
+                mistake = f"it returned {len(got)} entries; the stack always holds n"
+            elif got == want[::-1]:
+                mistake = "the entries are newest first; the stack is oldest first, the current observation last"
+            elif got[-1] != history[-1]:
+                mistake = "the last entry must be the current observation, history[-1]"
+            elif any(entry not in history for entry in got):
+                mistake = "it holds something that is not an entry of history: repeat the first entry instead"
+            elif length < n:
+                mistake = "before n observations exist, the missing older ones are copies of the first, history[0]"
+            else:
+                mistake = "these are not the last n entries"
+            raise CheckFailed(f"stack_frames is wrong for a {on}: {mistake}.")
+    return passed("stack_frames", cases)
+
+
+def check_early_fusion(fn: Callable[[Any], Any]) -> None:
+    """Check ``fn(frames) -> (B, n·C, H, W)`` for stacked frames (B, n, C, H, W).
+
+    The reference is :func:`labkit.stacking.early_fusion`.
+    """
+    import torch
+
+    from labkit.stacking import early_fusion
+
+    cases = [(2, 3, 2, 2, 3), (1, 4, 11, 2, 2), (3, 1, 3, 2, 4)]
+    for shape in cases:
+        frames = torch.arange(int(np.prod(shape)), dtype=torch.float32).reshape(shape)
+        on = f"frames of shape (B, n, C, H, W) = {shape}"
+        got = call_answer("early_fusion", fn, frames.clone(), on=f"for {on}")
+        want = early_fusion(frames)
+        if not isinstance(got, torch.Tensor) or tuple(got.shape) != tuple(want.shape):
+            shape_got = tuple(got.shape) if isinstance(got, torch.Tensor) else type(got).__name__
+            raise CheckFailed(f"early_fusion returned {shape_got} for {on}; the result is (B, n·C, H, W): "
+                              "one image per batch element with n·C channels")
+        if torch.equal(got, want):
+            continue
+        interleaved = frames.transpose(1, 2).reshape(want.shape)
+        if torch.equal(got, interleaved):
+            mistake = ("it interleaves the frames (channel 0 of every frame, then channel 1, …); keep each "
+                       "frame's C channels together, frame 0's first")
+        else:
+            mistake = "its pixels are mixed up: only the frame and channel axes are merged, in that order"
+        raise CheckFailed(f"early_fusion is wrong for {on}: {mistake}.")
+    return passed("early_fusion", len(cases))
