@@ -21,8 +21,11 @@ import collections
 import copy
 import json
 import multiprocessing
+import multiprocessing.context
 import time
 from collections.abc import Iterator
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -59,6 +62,7 @@ __all__ = [
     "DemoDataset",
     "DemoFormatError",
     "SettingsMismatchError",
+    "WorkersDiedError",
     "collect",
     "collect_demos",
     "episode_seed",
@@ -78,6 +82,15 @@ ENV_SETTINGS = ("image_size", "action_budget", "move_step_budget")
 
 class SettingsMismatchError(ValueError):
     """``collect_demos`` on a folder collected with other settings."""
+
+
+class WorkersDiedError(RuntimeError):
+    """The worker processes of a ``collect_demos(..., workers=k)`` call died; the message says what to do."""
+
+
+#: What fixes a script that calls collect_demos at top level (said by both errors below).
+GUARD_FIX = ('put the call under `if __name__ == "__main__":` (each process that multiprocessing '
+             'starts with "spawn" runs the top level of the script again)')
 
 
 # --------------------------------------------------------------------------- settings / meta
@@ -241,6 +254,19 @@ class CollectionSummary:
         return asdict(self)
 
 
+class _WorkerContext(multiprocessing.context.SpawnContext):
+    """The spawn context, making :class:`labkit.episodes.WorkerProcess` es and keeping them to stop them."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.processes: list[ep.WorkerProcess] = []
+
+    def Process(self, *args: Any, **kwargs: Any) -> ep.WorkerProcess:  # noqa: N802 (the context API's name)
+        process = ep.WorkerProcess(*args, **kwargs)
+        self.processes.append(process)
+        return process
+
+
 def _attempt_results(todo: Iterator[int], env_kwargs: dict[str, Any], folder: Path, seed: int,
                      workers: int, rss: dict[int, float]) -> Iterator[tuple[int, str | None]]:
     """Results of the attempts ``todo`` yields, **in that order**, from ``workers`` processes."""
@@ -254,27 +280,68 @@ def _attempt_results(todo: Iterator[int], env_kwargs: dict[str, Any], folder: Pa
         finally:
             ep.close_worker()
         return
-    # spawn: pybullet's C state does not survive fork reliably, and spawn works on every OS.
-    context = multiprocessing.get_context("spawn")
-    pool = context.Pool(workers, initializer=ep.init_worker, initargs=(env_kwargs, str(folder), seed))
-    pending: collections.deque = collections.deque()
+    # spawn: pybullet's C state does not survive fork reliably, and spawn works on every OS. Its
+    # workers do not re-run the caller's script (episodes.WorkerProcess), so a script without the
+    # __main__ guard and code piped to `python -` work too. A pool whose workers die raises
+    # BrokenProcessPool (multiprocessing.Pool would start new ones forever), said as WorkersDiedError.
+    context = _WorkerContext()
+    pool = ProcessPoolExecutor(workers, mp_context=context, initializer=ep.init_pool_worker,
+                               initargs=(env_kwargs, str(folder), seed))
+    pending: collections.deque[Future] = collections.deque()
+    done = 0
     try:
         for attempt in todo:
-            pending.append(pool.apply_async(ep.run_attempt, (attempt,)))
+            pending.append(pool.submit(ep.run_attempt, attempt))
             if len(pending) < workers * QUEUE_PER_WORKER:
                 continue
             yield _take(pending, rss)
+            done += 1
         while pending:
             yield _take(pending, rss)
+            done += 1
+    except BrokenProcessPool:
+        _stop(pool, context.processes)
+        raise WorkersDiedError(_died_message(context.processes, done)) from None
     finally:
-        pool.terminate()  # attempts past the N-th success are not waited for
-        pool.join()
+        _stop(pool, context.processes)  # attempts past the N-th success are not waited for
 
 
 def _take(pending: collections.deque, rss: dict[int, float]) -> tuple[int, str | None]:
-    k, reason, pid, mib = pending.popleft().get()
+    k, reason, pid, mib = pending.popleft().result()
     rss[pid] = max(mib, rss.get(pid, 0.0))
     return k, reason
+
+
+def _stop(pool: ProcessPoolExecutor, processes: list[multiprocessing.context.SpawnProcess]) -> None:
+    """End the workers now (attempts in flight are not waited for) and shut the pool down."""
+    started = [p for p in processes if p.pid is not None]
+    for process in started:
+        if process.is_alive():
+            process.terminate()
+    for process in started:
+        process.join(5)
+        if process.is_alive():
+            process.kill()
+            process.join()
+    pool.shutdown(wait=True, cancel_futures=True)  # its manager thread ends: it sees the workers gone
+
+
+def _died_message(processes: list[multiprocessing.context.SpawnProcess], done: int) -> str:
+    codes = ", ".join(str(p.exitcode) for p in processes if p.pid is not None and p.exitcode) or "unknown"
+    when = "before the first attempt came back" if done == 0 else f"after {done} attempt(s) came back"
+    return (f"collect_demos: its worker processes died {when} (exit code(s) {codes}). If a worker's "
+            f"traceback runs through your script, the script calls collect_demos at top level: {GUARD_FIX}, "
+            f"or use workers=1. Otherwise workers=1 rolls the attempts out in this process and shows the "
+            f"error itself; a negative exit code is a signal (-9: killed, often for lack of memory: use "
+            f"fewer workers or a smaller image_size).")
+
+
+def _refuse_in_a_starting_process() -> None:
+    """collect_demos called while a spawned process re-runs the caller's script: say how to fix it."""
+    if getattr(multiprocessing.current_process(), "_inheriting", False):
+        raise WorkersDiedError(
+            "collect_demos was called while a new process was starting: the script calls it at top "
+            f"level, and Python runs that again in each process it spawns; {GUARD_FIX}, or use workers=1")
 
 
 def collect_demos(path: str | Path, n: int, seed: int = 0, workers: int = 1, n_distractors: int = 1,
@@ -302,7 +369,9 @@ def collect(path: str | Path, n: int, seed: int = 0, workers: int = 1, n_distrac
             :class:`SettingsMismatchError` naming each setting that differs.
         n: how many successful episodes to keep (growing ``n`` on a finished folder extends it).
         seed: attempt k uses :func:`episode_seed` (seed, k) for the scene and the oracle's noise.
-        workers: processes rolling out attempts; the kept data does not depend on it.
+        workers: processes rolling out attempts; the kept data does not depend on it. They do
+            not run the calling script again, so a script needs no ``if __name__ == "__main__":``
+            guard for them, and code piped to ``python -`` works too.
         n_distractors: distractors per scene (0 to :data:`labkit.env.MAX_DISTRACTORS`).
         max_attempts: stop after this many new attempts (a time box); run again to resume.
         **env_kwargs: ``image_size``, ``action_budget``, ``move_step_budget`` of :class:`PutInEnv`.
@@ -310,6 +379,7 @@ def collect(path: str | Path, n: int, seed: int = 0, workers: int = 1, n_distrac
     Prints one stable summary line to stdout and the progress bar and timing to stderr, and
     returns the figures.
     """
+    _refuse_in_a_starting_process()
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ValueError(f"n (episodes to keep) must be a positive integer, got {n!r}")
     if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:

@@ -7,12 +7,17 @@ is described for people in ``data/README.md``; :data:`EPISODE_ARRAYS` is its def
 
 from __future__ import annotations
 
+import contextlib
 import io
+import multiprocessing.context
 import os
 import re
 import resource
+import signal
 import sys
+import threading
 import zipfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -118,6 +123,54 @@ _WORKER: dict[str, Any] = {}
 def init_worker(env_kwargs: dict[str, Any], folder: str, seed: int) -> None:
     """Per process: one env reused for every attempt (reset rebuilds the scene from its seed)."""
     _WORKER.update(env=PutInEnv(**env_kwargs), folder=Path(folder), seed=seed)
+
+
+def init_pool_worker(env_kwargs: dict[str, Any], folder: str, seed: int) -> None:
+    """:func:`init_worker` in a worker process: Ctrl-C is left to the parent, which stops the workers.
+
+    (Otherwise each worker prints its own KeyboardInterrupt traceback.)
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    init_worker(env_kwargs, folder, seed)
+
+
+#: Serialises the moments a :class:`WorkerProcess` hides ``__main__`` (one start at a time).
+_MAIN_HIDDEN = threading.Lock()
+
+
+@contextlib.contextmanager
+def main_not_rerun() -> Iterator[None]:
+    """While processes start: ``__main__`` without a file or spec, so spawn does not re-run it in them.
+
+    A spawned process normally runs the caller's script again (as ``__mp_main__``) before its
+    task. A collection worker needs none of it (its code is in this module), and re-running it is
+    what breaks: a script with no ``if __name__ == "__main__":`` guard calls collect_demos again
+    in every worker; code piped on stdin has no file to run; and a script that imports torch
+    costs each worker the memory this module avoids. Jupyter's ``__main__`` has neither already.
+    """
+    main = sys.modules.get("__main__")
+    with _MAIN_HIDDEN:
+        saved = {key: vars(main)[key] for key in ("__file__", "__spec__")
+                 if main is not None and vars(main).get(key) is not None}
+        for key in saved:
+            setattr(main, key, None)
+        try:
+            yield
+        finally:
+            for key, value in saved.items():
+                setattr(main, key, value)
+
+
+class WorkerProcess(multiprocessing.context.SpawnProcess):
+    """A spawned collection worker that does not re-run the caller's ``__main__`` (:func:`main_not_rerun`).
+
+    Defined here, not in :mod:`labkit.demos`, because the new process unpickles it by name, and
+    importing this module does not import torch.
+    """
+
+    def start(self) -> None:
+        with main_not_rerun():
+            super().start()
 
 
 def close_worker() -> None:
