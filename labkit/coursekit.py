@@ -15,6 +15,11 @@ An unanswered exercise raises ``NotImplementedError`` with a hint: its check cel
 calls exercise functions through :func:`exercise`, so the rest of it still runs on labkit's
 reference implementation.
 
+For nbgrader (``generate_assignment``, ``autograde``), :func:`write_student_notebooks` also writes
+nbgrader's cell metadata into ``solutions/`` (:func:`add_nbgrader_metadata`: roles follow from the
+course's structure, never typed by hand), and a course's ``nbgrader_config.py`` calls
+:func:`configure_nbgrader`, so that nbgrader's release has the same cells as ``notebooks/``.
+
 Command line: ``python -m labkit notebooks [--execute] [--only 01]``.
 """
 
@@ -25,23 +30,33 @@ import copy
 import functools
 import json
 import os
+import re
 import sys
 import time
 from collections.abc import Callable, MutableMapping
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import nbformat
 from nbformat import NotebookNode
 
 from labkit.atomic import write_text
 
+if TYPE_CHECKING:
+    from traitlets.config import Config
+
 __all__ = [
     "NOTEBOOK_ENV",
     "NOTEBOOK_ENV_UNSET",
     "DEFAULT_HINT",
     "RAISES_TAG",
+    "NBGRADER_SCHEMA_VERSION",
+    "EXERCISE_POINTS",
+    "HOMEWORK_POINTS",
     "strip_solutions",
+    "nbgrader_cell_metadata",
+    "add_nbgrader_metadata",
+    "configure_nbgrader",
     "student_notebook",
     "write_student_notebooks",
     "apply_notebook_env",
@@ -83,13 +98,15 @@ NOTEBOOK_ENV_UNSET: tuple[str, ...] = ("MPLBACKEND",)
 # --------------------------------------------------------------------------- solutions -> student
 
 
-def strip_solutions(source: str) -> str:
+def strip_solutions(source: str, drop_hidden_tests: bool = True) -> str:
     """Return ``source`` with solution regions replaced by a stub and hidden tests removed.
 
     Each ``### BEGIN SOLUTION`` … ``### END SOLUTION`` region becomes ``# YOUR CODE HERE`` and
     ``raise NotImplementedError("<hint>")`` at the BEGIN line's indentation. The hint is taken from
     a ``### HINT: text`` line when it is the first line inside the region, else
-    :data:`DEFAULT_HINT`. ``### BEGIN HIDDEN TESTS`` … ``### END HIDDEN TESTS`` regions are dropped.
+    :data:`DEFAULT_HINT`. ``### BEGIN HIDDEN TESTS`` … ``### END HIDDEN TESTS`` regions are dropped,
+    unless ``drop_hidden_tests`` is false: nbgrader must see them in its grade cells, to store them
+    before its own ClearHiddenTests removes them (:func:`configure_nbgrader`).
 
     Raises:
         ValueError: a nested or unclosed region or a stray END marker; the message names the
@@ -113,6 +130,8 @@ def strip_solutions(source: str) -> str:
             begin_line = number
             indent = line[: len(line) - len(line.lstrip())]
             region_lines = []
+            if region == "hidden" and not drop_hidden_tests:
+                out.append(line)
         elif marker in (END_SOLUTION, END_HIDDEN):
             expected = END_SOLUTION if region == "solution" else END_HIDDEN
             if region is None or marker != expected:
@@ -120,6 +139,8 @@ def strip_solutions(source: str) -> str:
             if region == "solution":
                 out.append(f"{indent}# YOUR CODE HERE")
                 out.append(f"{indent}raise NotImplementedError({_hint(region_lines)})")
+            elif not drop_hidden_tests:
+                out.extend(region_lines + [line])
             region = None
         elif region is not None:
             region_lines.append(line)
@@ -164,7 +185,10 @@ def student_notebook(nb: NotebookNode) -> NotebookNode:
     """Return a student copy of an instructor notebook: solutions stripped, no outputs.
 
     Code cells lose their outputs, execution counts and execution timestamps; markdown and
-    notebook metadata are kept. ``nb`` itself is not modified.
+    notebook metadata are kept, nbgrader's cell metadata too (autograding a submission finds its
+    cells by their grade_id). Cells with an nbgrader role get the :data:`LOCK_FLAGS` that
+    ``nbgrader generate_assignment`` sets, so that both make the same copy. ``nb`` itself is not
+    modified.
 
     Raises:
         ValueError: bad solution markers; the message names the cell and the line.
@@ -180,7 +204,166 @@ def student_notebook(nb: NotebookNode) -> NotebookNode:
         cell.outputs = []
         cell.execution_count = None
         cell.metadata.pop("execution", None)
+        role = _cell_role(cell)
+        if role is not None:
+            cell.metadata.update(LOCK_FLAGS[role])
     return student
+
+
+# --------------------------------------------------------------------------- nbgrader
+
+#: The version of nbgrader's cell metadata (``metadata.nbgrader``) that nbgrader 0.9 reads and writes.
+NBGRADER_SCHEMA_VERSION = 3
+#: Points of an exercise's check cell (a ``labkit.checks`` call): all or nothing, like the check.
+EXERCISE_POINTS = 1
+#: Points of a cell whose test is the instructor's hidden asserts (the homework's last cell).
+HOMEWORK_POINTS = 1
+#: Jupyter's own cell flags that nbgrader's LockCells sets in a student copy, by the cell's role.
+LOCK_FLAGS: dict[str, dict[str, bool]] = {
+    "answer": {"deletable": False},
+    "test": {"deletable": False, "editable": False},
+    "read-only": {"deletable": False, "editable": False},
+}
+#: Cell metadata keys that grading depends on, compared by :func:`sync_check`.
+GRADING_KEYS = ("nbgrader", "deletable", "editable")
+#: nbgrader per-cell timeout in seconds when autograding: the course's cells train models (nbgrader's default is 30 s).
+AUTOGRADE_CELL_TIMEOUT_S = 600
+
+_FIRST_DEF = re.compile(r"^def\s+(\w+)", re.MULTILINE)
+_CHECK_CALL = re.compile(r"checks\.check_\w+\(\s*(\w+)")
+_EXERCISE_CALL = re.compile(r"coursekit\.exercise\(\s*(\w+)")
+
+
+def _has_marker(source: str, marker: str) -> bool:
+    """Whether a line of ``source`` is ``marker`` (what :func:`strip_solutions` acts on)."""
+    return any(line.strip() == marker for line in source.split("\n"))
+
+
+def nbgrader_cell_metadata(nb: NotebookNode) -> list[dict[str, Any] | None]:
+    """The ``metadata.nbgrader`` each cell of an instructor notebook needs (``None``: none).
+
+    Why: ``nbgrader generate_assignment`` refuses a solution region outside a solution cell and
+    hidden tests outside a grade cell; the roles follow from the course's structure, so they are
+    computed here and never typed by hand. A code cell with a solution region is an answer cell
+    (grade_id: the first function it defines), one that calls ``labkit.checks`` or holds hidden
+    tests is an autograded test (``test_<function>``: the checked function, else the answer
+    before it), and one that calls :func:`exercise` is read-only (``use_<function>``), so that
+    autograding restores it and the rest of the notebook runs on what the check judged.
+
+    Raises:
+        ValueError: a cell that is both answer and test, an answer that defines no function,
+            hidden tests before any answer, or two cells with the same grade_id.
+    """
+    roles: list[dict[str, Any] | None] = []
+    owners: dict[str, int] = {}
+    last_answer: str | None = None
+    for index, cell in enumerate(nb.cells):
+        meta: dict[str, Any] | None = None
+        source = cell.source if cell.cell_type == "code" else ""
+        answer = _has_marker(source, BEGIN_SOLUTION)
+        hidden = _has_marker(source, BEGIN_HIDDEN)
+        check = _CHECK_CALL.search(source)
+        use = _EXERCISE_CALL.search(source)
+        if answer and (check or hidden):
+            raise ValueError(f"code cell {index}: a solution region and a test in one cell (split them: "
+                             "nbgrader restores a test cell from the instructor's copy, answer included)")
+        if answer:
+            definition = _FIRST_DEF.search(source)
+            if definition is None:
+                raise ValueError(f"code cell {index}: a solution region outside a function "
+                                 "(an exercise is a function `def my_...`, whose name is the cell's grade_id)")
+            last_answer = definition.group(1)
+            meta = {"grade": False, "grade_id": last_answer, "locked": False, "solution": True}
+        elif check or hidden:
+            tested = check.group(1) if check else last_answer
+            if tested is None:
+                raise ValueError(f"code cell {index}: hidden tests before any solution cell")
+            meta = {"grade": True, "grade_id": f"test_{tested}", "locked": True, "solution": False,
+                    "points": EXERCISE_POINTS if check else HOMEWORK_POINTS}
+        elif use:
+            meta = {"grade": False, "grade_id": f"use_{use.group(1)}", "locked": True, "solution": False}
+        if meta is not None:
+            meta["schema_version"] = NBGRADER_SCHEMA_VERSION
+            if meta["grade_id"] in owners:
+                raise ValueError(f"code cells {owners[meta['grade_id']]} and {index}: both have nbgrader "
+                                 f"grade_id {meta['grade_id']!r}")
+            owners[meta["grade_id"]] = index
+        roles.append(meta)
+    return roles
+
+
+def add_nbgrader_metadata(nb: NotebookNode) -> bool:
+    """Set every cell's ``metadata.nbgrader`` to :func:`nbgrader_cell_metadata`, in place.
+
+    A cell without a role loses any ``nbgrader`` entry it had (e.g. from an earlier role).
+    Returns whether anything changed, so that an unchanged instructor notebook is not rewritten.
+    """
+    changed = False
+    for cell, meta in zip(nb.cells, nbgrader_cell_metadata(nb)):
+        if cell.metadata.get("nbgrader") == meta:
+            continue
+        if meta is None:
+            del cell.metadata["nbgrader"]
+        else:
+            cell.metadata["nbgrader"] = nbformat.from_dict(meta)
+        changed = True
+    return changed
+
+
+def _cell_role(cell: NotebookNode) -> str | None:
+    """``"answer"``, ``"test"`` or ``"read-only"`` from a cell's nbgrader metadata, else None."""
+    meta = cell.metadata.get("nbgrader")
+    if not meta:
+        return None
+    if meta.get("solution"):
+        return "answer"
+    if meta.get("grade"):
+        return "test"
+    return "read-only" if meta.get("locked") else None
+
+
+def configure_nbgrader(c: Config) -> None:
+    """Settings for nbgrader in a course's ``nbgrader_config.py``: ``configure_nbgrader(get_config())``.
+
+    Why: nbgrader's own ClearSolutions replaces every solution region by one fixed stub, and the
+    exercise's hint (the ``### HINT:`` line) would be lost; labkit's replaces it by the same stub
+    as ``python -m labkit notebooks`` (:func:`strip_solutions`), so nbgrader's release and
+    ``notebooks/`` have the same cells. Autograding also gets a per-cell timeout long enough for
+    the course's cells. nbgrader must be installed (it is imported here).
+    """
+    from nbgrader.converters import GenerateAssignment
+    from nbgrader.preprocessors import ClearSolutions
+
+    preprocessors = GenerateAssignment.class_traits()["preprocessors"].default()
+    if ClearSolutions not in preprocessors:
+        raise RuntimeError("this nbgrader's generate_assignment has no ClearSolutions step to replace")
+    hinted = _hinted_clear_solutions()
+    c.GenerateAssignment.preprocessors = [hinted if step is ClearSolutions else step for step in preprocessors]
+    c.Execute.timeout = AUTOGRADE_CELL_TIMEOUT_S
+
+
+@functools.cache
+def _hinted_clear_solutions() -> type:
+    """nbgrader's ClearSolutions, with :func:`strip_solutions`'s stub (hint included) in code cells.
+
+    It overrides a private method of nbgrader's (``_replace_solution_region``, nbgrader 0.9.6 as
+    pinned): ``tests/test_nbgrader.py`` fails if another nbgrader stops calling it.
+    """
+    from nbgrader.preprocessors import ClearSolutions
+
+    class HintedClearSolutions(ClearSolutions):
+        """ClearSolutions whose code stub is labkit's ``raise NotImplementedError("<hint>")``."""
+
+        def _replace_solution_region(self, cell: NotebookNode, language: str) -> bool:
+            if cell.cell_type != "code" or language != "python":
+                return super()._replace_solution_region(cell, language)
+            # Hidden tests stay: nbgrader stores grade cells with them, then clears them itself.
+            stripped = strip_solutions(cell.source, drop_hidden_tests=False)
+            replaced = stripped != cell.source
+            cell.source = stripped
+            return replaced
+
+    return HintedClearSolutions
 
 
 def _notebooks_in(folder: Path, only: str | None = None) -> list[Path]:
@@ -204,8 +387,11 @@ def write_student_notebooks(
 ) -> list[Path]:
     """Write ``notebooks/NN_*.ipynb`` from each ``solutions/NN_*.ipynb``; return the paths written.
 
-    The student copies have no outputs: run :func:`execute_notebook` on them afterwards.
-    ``only`` restricts the work to notebooks whose name starts with it (e.g. ``"01"``).
+    Each instructor notebook first gets its nbgrader cell metadata (:func:`add_nbgrader_metadata`),
+    written back into ``solutions/`` when it changed (outputs kept), so that ``nbgrader
+    generate_assignment`` accepts it. The student copies have no outputs: run
+    :func:`execute_notebook` on them afterwards. ``only`` restricts the work to notebooks whose
+    name starts with it (e.g. ``"01"``).
     """
     solutions, notebooks = Path(solutions_dir), Path(notebooks_dir)
     if not solutions.is_dir():
@@ -215,6 +401,8 @@ def write_student_notebooks(
     for source in _notebooks_in(solutions, only):
         nb = nbformat.read(source, as_version=4)
         try:
+            if add_nbgrader_metadata(nb):
+                _write_atomic(nb, source)
             student = student_notebook(nb)
         except ValueError as error:
             raise ValueError(f"{source}: {error}") from None
@@ -294,10 +482,11 @@ def sync_check(
 ) -> list[str]:
     """List how ``notebooks/`` differs from what ``solutions/`` would generate; ``[]`` if in sync.
 
-    Reports a missing student notebook, a student notebook without a solution, and cells whose
-    type, code source (compared with :func:`strip_solutions`), markdown or tags differ (a check
-    cell's :data:`RAISES_TAG` is what lets an unanswered notebook run on). Outputs and other
-    metadata are not compared.
+    Reports a missing student notebook, a student notebook without a solution, an instructor
+    notebook whose nbgrader metadata is not what :func:`add_nbgrader_metadata` writes, and cells
+    whose type, code source (compared with :func:`strip_solutions`), markdown, tags (a check
+    cell's :data:`RAISES_TAG` is what lets an unanswered notebook run on) or nbgrader metadata and
+    :data:`LOCK_FLAGS` differ. Outputs and other metadata are not compared.
     """
     solutions, notebooks = Path(solutions_dir), Path(notebooks_dir)
     problems: list[str] = []
@@ -307,7 +496,11 @@ def sync_check(
             problems.append(f"{target}: missing (generate it from {source})")
             continue
         try:
-            expected = student_notebook(nbformat.read(source, as_version=4))
+            instructor = nbformat.read(source, as_version=4)
+            if add_nbgrader_metadata(instructor):  # so is its student copy: one line says both
+                problems.append(f"{source}: nbgrader metadata out of date")
+                continue
+            expected = student_notebook(instructor)
         except ValueError as error:
             problems.append(f"{source}: {error}")
             continue
@@ -338,7 +531,16 @@ def _cell_differences(expected: NotebookNode, actual: NotebookNode, target: Path
         elif want.metadata.get("tags", []) != got.metadata.get("tags", []):
             problems.append(f"{target}: cell {index} tags {got.metadata.get('tags', [])} differ from the "
                             f"solutions notebook's {want.metadata.get('tags', [])}")
+        elif _grading_metadata(want) != _grading_metadata(got):
+            problems.append(f"{target}: cell {index} nbgrader metadata {_grading_metadata(got)} differs from "
+                            f"the expected {_grading_metadata(want)}")
     return problems
+
+
+
+def _grading_metadata(cell: NotebookNode) -> dict[str, Any]:
+    """The part of a cell's metadata that nbgrader reads or writes (see :data:`GRADING_KEYS`)."""
+    return {key: cell.metadata[key] for key in GRADING_KEYS if key in cell.metadata}
 
 
 # --------------------------------------------------------------------------- runtime helper

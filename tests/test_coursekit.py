@@ -8,6 +8,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import nbformat
 import pytest
@@ -37,6 +38,8 @@ assert area(2, 3) == 6
 ### BEGIN HIDDEN TESTS
 assert area(0, 3) == 0
 ### END HIDDEN TESTS"""
+#: SOLVED as an exercise is written in a notebook: the answer cell, then the cell that tests it.
+ANSWER, TEST = SOLVED.split("\n\n", 1)
 
 
 # --------------------------------------------------------------------------- strip_solutions
@@ -97,23 +100,23 @@ def test_bad_markers_name_the_line(source: str, message: str) -> None:
 
 
 def solutions_notebook() -> nbformat.NotebookNode:
-    """A tiny executed-looking instructor notebook."""
-    code = new_code_cell(SOLVED, execution_count=1, outputs=[
+    """A tiny executed-looking instructor notebook: a markdown cell, an answer cell, its test."""
+    code = new_code_cell(ANSWER, execution_count=1, outputs=[
         nbformat.v4.new_output("stream", name="stdout", text="6\n")])
     code.metadata["execution"] = {"iopub.execute_input": "2024-01-01T00:00:00Z"}
-    return new_notebook(cells=[new_markdown_cell("# Areas"), code])
+    return new_notebook(cells=[new_markdown_cell("# Areas"), code, new_code_cell(TEST)])
 
 
 def test_student_notebook_strips_and_clears() -> None:
     nb = solutions_notebook()
     student = student_notebook(nb)
-    markdown, code = student.cells
+    markdown, code, test = student.cells
     assert markdown.source == "# Areas"
     assert "return w * h" not in code.source and "# YOUR CODE HERE" in code.source
-    assert "HIDDEN" not in code.source
+    assert "HIDDEN" not in test.source and "assert area(2, 3) == 6" in test.source
     assert code.outputs == [] and code.execution_count is None
     assert "execution" not in code.metadata
-    assert nb.cells[1].source == SOLVED and nb.cells[1].outputs  # the original is untouched
+    assert nb.cells[1].source == ANSWER and nb.cells[1].outputs  # the original is untouched
     nbformat.validate(student)
 
 
@@ -138,7 +141,7 @@ def test_write_student_notebooks(tmp_path: Path) -> None:
     assert written == [notebooks / "01_areas.ipynb", notebooks / "02_more.ipynb"]
     assert sorted(p.name for p in notebooks.iterdir()) == ["01_areas.ipynb", "02_more.ipynb"]
     student = nbformat.read(written[0], as_version=4)
-    assert student.cells[1].source == strip_solutions(SOLVED)
+    assert student.cells[1].source == strip_solutions(ANSWER)
     # Rewriting replaces the file and leaves no temporary file behind.
     assert write_student_notebooks(solutions, notebooks, only="02") == [written[1]]
     assert sorted(p.name for p in notebooks.iterdir()) == ["01_areas.ipynb", "02_more.ipynb"]
@@ -152,7 +155,7 @@ def test_write_failure_keeps_the_old_file(tmp_path: Path) -> None:
     bad = nbformat.read(solutions / "01_areas.ipynb", as_version=4)
     bad.cells[1].source += "\n### BEGIN SOLUTION"
     nbformat.write(bad, solutions / "01_areas.ipynb")
-    with pytest.raises(ValueError, match="01_areas.ipynb: code cell 1: line 12"):
+    with pytest.raises(ValueError, match="01_areas.ipynb: code cell 1: line 7"):
         write_student_notebooks(solutions, notebooks)
     assert (notebooks / "01_areas.ipynb").read_text() == before
     assert sorted(p.name for p in notebooks.iterdir()) == ["01_areas.ipynb", "02_more.ipynb"]
@@ -171,7 +174,7 @@ def test_sync_check_detects_drift(tmp_path: Path) -> None:
     nbformat.write(student, notebooks / "01_areas.ipynb")
     assert sync_check(solutions, notebooks) == []
     student.cells[0].source = "# Areas!"
-    student.cells[1].source = SOLVED  # the answer leaked into the student copy
+    student.cells[1].source = ANSWER  # the answer leaked into the student copy
     nbformat.write(student, notebooks / "01_areas.ipynb")
     problems = sync_check(solutions, notebooks)
     assert len(problems) == 2
@@ -186,16 +189,16 @@ def test_sync_check_compares_tags(tmp_path: Path) -> None:
     """A check cell's raises-exception tag is what lets an unanswered student notebook run on."""
     solutions, notebooks = make_course(tmp_path)
     nb = nbformat.read(solutions / "01_areas.ipynb", as_version=4)
-    nb.cells[1].metadata["tags"] = [coursekit.RAISES_TAG]
+    nb.cells[2].metadata["tags"] = [coursekit.RAISES_TAG]
     nbformat.write(nb, solutions / "01_areas.ipynb")
     write_student_notebooks(solutions, notebooks)
-    assert nbformat.read(notebooks / "01_areas.ipynb", as_version=4).cells[1].metadata["tags"] == [
+    assert nbformat.read(notebooks / "01_areas.ipynb", as_version=4).cells[2].metadata["tags"] == [
         coursekit.RAISES_TAG]
     assert sync_check(solutions, notebooks) == []
     student = nbformat.read(notebooks / "01_areas.ipynb", as_version=4)
-    del student.cells[1].metadata["tags"]
+    del student.cells[2].metadata["tags"]
     nbformat.write(student, notebooks / "01_areas.ipynb")
-    expected = (f"{notebooks / '01_areas.ipynb'}: cell 1 tags [] differ from the solutions notebook's "
+    expected = (f"{notebooks / '01_areas.ipynb'}: cell 2 tags [] differ from the solutions notebook's "
                 "['raises-exception']")
     assert sync_check(solutions, notebooks) == [expected]
 
@@ -216,6 +219,120 @@ def test_main_writes_and_reports(tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert capsys.readouterr().out == f"wrote {notebooks / '01_areas.ipynb'}\n"
     assert coursekit.main(argv[:-1] + ["09"]) == 1
     assert "no [0-9][0-9]_*.ipynb" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- nbgrader metadata
+
+
+def test_strip_can_keep_hidden_tests_for_nbgrader() -> None:
+    kept = strip_solutions(SOLVED, drop_hidden_tests=False)
+    assert kept == strip_solutions(SOLVED) + "\n### BEGIN HIDDEN TESTS\nassert area(0, 3) == 0\n### END HIDDEN TESTS"
+    with pytest.raises(ValueError, match="line 2: .*nested"):
+        strip_solutions("### BEGIN HIDDEN TESTS\n### BEGIN SOLUTION", drop_hidden_tests=False)
+
+
+def exercise_notebook() -> nbformat.NotebookNode:
+    """An exercise as the course writes one, then a homework whose test is hidden."""
+    return new_notebook(cells=[
+        new_markdown_cell("## Exercise: areas"),
+        new_code_cell("import numpy as np"),
+        new_code_cell(ANSWER.replace("def area", "def my_area")),
+        new_code_cell("checks.check_area(my_area)"),
+        new_code_cell("area = coursekit.exercise(my_area, reference_area)\nprint(area(2, 3))"),
+        new_markdown_cell("## Homework"),
+        new_code_cell("def my_volume(w, h, d):\n    ### BEGIN SOLUTION\n    return w * h * d\n    ### END SOLUTION"),
+        new_code_cell("print(my_volume(1, 2, 3))\n### BEGIN HIDDEN TESTS\nassert my_volume(1, 2, 3) == 6\n"
+                      "### END HIDDEN TESTS"),
+    ])
+
+
+def test_nbgrader_roles_follow_the_course_structure() -> None:
+    def cell(grade_id: str, **role: Any) -> dict[str, Any]:
+        return {"grade_id": grade_id, "schema_version": coursekit.NBGRADER_SCHEMA_VERSION, **role}
+
+    assert coursekit.nbgrader_cell_metadata(exercise_notebook()) == [
+        None,
+        None,
+        cell("my_area", grade=False, locked=False, solution=True),
+        cell("test_my_area", grade=True, locked=True, solution=False, points=coursekit.EXERCISE_POINTS),
+        cell("use_my_area", grade=False, locked=True, solution=False),
+        None,
+        cell("my_volume", grade=False, locked=False, solution=True),
+        cell("test_my_volume", grade=True, locked=True, solution=False, points=coursekit.HOMEWORK_POINTS),
+    ]
+
+
+@pytest.mark.parametrize(("cells", "message"), [
+    ([SOLVED], r"code cell 0: a solution region and a test in one cell"),
+    (["x = 1\n### BEGIN SOLUTION\nx = 2\n### END SOLUTION"], r"code cell 0: a solution region outside a function"),
+    (["print(1)\n### BEGIN HIDDEN TESTS\nassert True\n### END HIDDEN TESTS"], r"code cell 0: hidden tests before"),
+    ([ANSWER, "checks.check_area(area)", "checks.check_other(area)"], r"code cells 1 and 2: .*'test_area'"),
+])
+def test_nbgrader_roles_refuse_what_nbgrader_cannot_grade(cells: list[str], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        coursekit.nbgrader_cell_metadata(new_notebook(cells=[new_code_cell(c) for c in cells]))
+
+
+def test_add_nbgrader_metadata_is_idempotent_and_drops_stale_roles() -> None:
+    nb = exercise_notebook()
+    assert coursekit.add_nbgrader_metadata(nb) is True
+    assert nb.cells[3].metadata["nbgrader"]["grade_id"] == "test_my_area"
+    assert coursekit.add_nbgrader_metadata(nb) is False
+    nb.cells[1].metadata["nbgrader"] = {"grade": True, "grade_id": "old", "locked": True, "solution": False,
+                                        "points": 3, "schema_version": 3}  # a cell that had a role once
+    assert coursekit.add_nbgrader_metadata(nb) is True
+    assert "nbgrader" not in nb.cells[1].metadata
+    nbformat.validate(nb)
+
+
+def test_student_notebook_locks_like_nbgrader() -> None:
+    nb = exercise_notebook()
+    coursekit.add_nbgrader_metadata(nb)
+    student = student_notebook(nb)
+    flags = [{k: c.metadata[k] for k in ("deletable", "editable") if k in c.metadata} for c in student.cells]
+    assert flags == [{}, {}, {"deletable": False}, {"deletable": False, "editable": False},
+                     {"deletable": False, "editable": False}, {}, {"deletable": False},
+                     {"deletable": False, "editable": False}]
+    assert [c.metadata.get("nbgrader") for c in student.cells] == [c.metadata.get("nbgrader") for c in nb.cells]
+    assert all("editable" not in c.metadata for c in nb.cells)  # the instructor can still edit every cell
+
+
+def test_write_student_notebooks_writes_nbgrader_metadata_into_solutions(tmp_path: Path) -> None:
+    solutions, notebooks = make_course(tmp_path)
+    nbformat.write(exercise_notebook(), solutions / "01_areas.ipynb")
+    write_student_notebooks(solutions, notebooks)
+    instructor = nbformat.read(solutions / "01_areas.ipynb", as_version=4)
+    assert [c.metadata.get("nbgrader") for c in instructor.cells] == coursekit.nbgrader_cell_metadata(instructor)
+    assert instructor.cells[2].source == exercise_notebook().cells[2].source  # only metadata changed
+    unchanged = (solutions / "02_more.ipynb").read_text()
+    write_student_notebooks(solutions, notebooks)
+    assert (solutions / "02_more.ipynb").read_text() == unchanged
+
+
+def test_sync_check_reports_nbgrader_metadata(tmp_path: Path) -> None:
+    solutions, notebooks = make_course(tmp_path)
+    nbformat.write(exercise_notebook(), solutions / "01_areas.ipynb")
+    write_student_notebooks(solutions, notebooks)
+    assert sync_check(solutions, notebooks) == []
+
+    student = nbformat.read(notebooks / "01_areas.ipynb", as_version=4)
+    del student.cells[3].metadata["nbgrader"]  # autograde would not find this test in a submission
+    nbformat.write(student, notebooks / "01_areas.ipynb")
+    (problem,) = sync_check(solutions, notebooks)
+    assert "cell 3 nbgrader metadata" in problem
+
+    instructor = nbformat.read(solutions / "01_areas.ipynb", as_version=4)
+    del instructor.cells[2].metadata["nbgrader"]
+    nbformat.write(instructor, solutions / "01_areas.ipynb")
+    assert sync_check(solutions, notebooks) == [f"{solutions / '01_areas.ipynb'}: nbgrader metadata out of date"]
+
+
+@pytest.mark.parametrize("path", sorted((REPO / "solutions").glob("[0-9][0-9]_*.ipynb")), ids=lambda p: p.stem)
+def test_solutions_carry_nbgrader_metadata(path: Path) -> None:
+    """solutions/ holds exactly the nbgrader metadata `python -m labkit notebooks` writes."""
+    nb = nbformat.read(path, as_version=4)
+    assert [c.metadata.get("nbgrader") for c in nb.cells] == coursekit.nbgrader_cell_metadata(nb), (
+        "run `python -m labkit notebooks --execute`")
 
 
 # --------------------------------------------------------------------------- exercise()
@@ -456,8 +573,8 @@ def test_stored_outputs_raise_only_where_expected(path: Path) -> None:
 
 def test_relative_paths_drops_the_checkout() -> None:
     root = Path("/home/student/course")
-    line = f"File {root}/labkit/checks.py:59, in _call"
-    assert coursekit.relative_paths(line, root) == "File labkit/checks.py:59, in _call"
+    line = f"File {root}/labkit/checks/common.py:27, in call_answer"
+    assert coursekit.relative_paths(line, root) == "File labkit/checks/common.py:27, in call_answer"
     assert coursekit.relative_paths("File /elsewhere/x.py:1", root) == "File /elsewhere/x.py:1"
 
 
@@ -472,7 +589,7 @@ def test_execute_notebook_stores_relative_tracebacks(tmp_path: Path) -> None:
     coursekit.execute_notebook(path, timeout_s=60)
     (output,) = nbformat.read(path, as_version=4).cells[0].outputs
     traceback = "\n".join(output.traceback)
-    assert "labkit/checks.py" in traceback
+    assert "labkit/checks/" in traceback
     assert str(coursekit.PACKAGE_ROOT) not in traceback
 
 
