@@ -1,12 +1,14 @@
-"""End to end in a real browser: JupyterLab, the instruction panel, Run, the rollout replay.
+"""End to end in a real browser: JupyterLab and Jupyter Notebook, the instruction panel, Run, the replay.
 
 Why: tests/test_widgets.py drives the widgets' Python half; only a browser shows that the
 JavaScript half draws them and sends a student's typing and clicks back to the kernel. This test
-starts JupyterLab on a free localhost port with a token, in a temporary copy of
-``tests/browser/widget_demo.ipynb``, and drives Debian's ``chromium`` with Playwright (the Python
-package, pointed at the system browser: no browser download). It runs the notebook, types an
-instruction into the panel's text box, presses Run, finds the replay's image and its success
-banner, and keeps two screenshots for the README (``docs/screenshots/``).
+starts each front-end a student may open the course in, JupyterLab (``jupyter lab``) and Jupyter
+Notebook 7 (``jupyter notebook``, the ``notebook`` package), on a free localhost port with a token,
+in a temporary copy of ``tests/browser/widget_demo.ipynb``, and drives Debian's ``chromium`` with
+Playwright (the Python package, pointed at the system browser: no browser download). It runs the
+notebook, types an instruction into the panel's text box, presses Run, finds the replay's image and
+its success banner, and, in JupyterLab, keeps two screenshots for the README (``docs/screenshots/``).
+The pre-7 "classic" Notebook (``nbclassic``) is not tested.
 
 It skips, saying why, only where no browser can start: no chromium at :data:`CHROMIUM`
 (``apt-get install chromium``; ``.ci/run`` does this) or a chromium that will not launch. Anything
@@ -49,6 +51,11 @@ SERVER_POLLS = 240  # 2 minutes for JupyterLab to answer
 PAGE_TIMEOUT_MS = 180_000  # JupyterLab's page, the kernel, `import labkit`
 RUN_TIMEOUT_MS = 120_000  # one oracle episode at 64x128 takes about 0.1 s of it
 SHUTDOWN_TIMEOUT_S = 30
+#: The front-ends: the module that starts its server, its app's name for options, a notebook's URL.
+FRONT_ENDS = {
+    "jupyterlab": ("jupyterlab", "LabApp", "lab/tree/{name}"),
+    "notebook": ("notebook", "JupyterNotebookApp", "notebooks/{name}"),
+}
 
 
 def free_port() -> int:
@@ -78,9 +85,11 @@ def browser():
 
 
 class JupyterLab:
-    """A JupyterLab server of our own: temporary folders, a free port, a token, shut down after."""
+    """A JupyterLab (or Notebook) server of our own: temporary folders, a free port, a token, shut down after."""
 
-    def __init__(self, root: Path, scratch: Path) -> None:
+    def __init__(self, root: Path, scratch: Path, front_end: str = "jupyterlab") -> None:
+        module, app, self.notebook_path = FRONT_ENDS[front_end]
+        self.front_end = front_end
         self.port = free_port()
         self.token = os.urandom(16).hex()
         self.log_path = scratch / "jupyterlab.log"
@@ -96,12 +105,12 @@ class JupyterLab:
                    JUPYTERLAB_WORKSPACES_DIR=str(dirs["workspaces"]), JUPYTER_RUNTIME_DIR=str(dirs["runtime"]),
                    # the kernel runs in the temporary folder and must import this checkout's labkit
                    PYTHONPATH=os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH", "")) if p))
-        command = [sys.executable, "-m", "jupyterlab", "--no-browser", "--ServerApp.ip=127.0.0.1",
+        command = [sys.executable, "-m", module, "--no-browser", "--ServerApp.ip=127.0.0.1",
                    f"--ServerApp.port={self.port}", "--ServerApp.port_retries=0",
                    f"--IdentityProvider.token={self.token}", f"--ServerApp.root_dir={root}",
-                   "--LabApp.expose_app_in_browser=True", "--LabApp.news_url=None",
-                   "--LabApp.check_for_updates_class=jupyterlab.NeverCheckForUpdate",
-                   "--ServerApp.terminals_enabled=False"]
+                   f"--{app}.expose_app_in_browser=True", "--ServerApp.terminals_enabled=False"]
+        if front_end == "jupyterlab":  # Notebook 7 has neither
+            command += ["--LabApp.news_url=None", "--LabApp.check_for_updates_class=jupyterlab.NeverCheckForUpdate"]
         if hasattr(os, "geteuid") and os.geteuid() == 0:
             command.append("--allow-root")  # CI containers run as root
         self._log = open(self.log_path, "wb")
@@ -144,8 +153,15 @@ class JupyterLab:
         self._log.close()
 
 
-@pytest.fixture
-def lab(tmp_path):
+@pytest.fixture(params=list(FRONT_ENDS))
+def lab(request, tmp_path):
+    """A server of each front-end (``lab.front_end``), serving a clean copy of the demo notebook."""
+    front_end = request.param
+    try:
+        __import__(FRONT_ENDS[front_end][0])
+    except ImportError:
+        pytest.fail(f"the {front_end} package is missing; it is pinned in requirements.txt: "
+                    "pip install -r requirements.txt")
     root = tmp_path / "notebooks"
     root.mkdir()
     nb = nbformat.read(DEMO_NOTEBOOK, as_version=4)
@@ -153,7 +169,7 @@ def lab(tmp_path):
         if cell.cell_type == "code":
             cell.outputs, cell.execution_count = [], None
     nbformat.write(nb, root / DEMO_NOTEBOOK.name)
-    server = JupyterLab(root, tmp_path / "jupyter")
+    server = JupyterLab(root, tmp_path / "jupyter", front_end)
     try:
         server.wait_until_up()
         yield server
@@ -177,7 +193,7 @@ def test_type_an_instruction_run_it_and_see_the_replay(browser, lab, tmp_path):
     errors: list[str] = []
     page.on("pageerror", lambda error: errors.append(str(error)))
     try:
-        page.goto(f"{lab.url}/lab/tree/{DEMO_NOTEBOOK.name}?token={lab.token}")
+        page.goto(f"{lab.url}/{lab.notebook_path.format(name=DEMO_NOTEBOOK.name)}?token={lab.token}")
         # window.jupyterapp (expose_app_in_browser): run the notebook once its kernel is ready
         page.wait_for_function("() => { const nb = window.jupyterapp?.shell.currentWidget;"
                                " return nb?.sessionContext?.isReady && nb.content?.widgets?.length > 0; }")
@@ -201,25 +217,29 @@ def test_type_an_instruction_run_it_and_see_the_replay(browser, lab, tmp_path):
         expect(step_info).to_contain_text("step 0 of 4")
         expect(panel.locator(".labkit-message")).to_have_text("")
         expect(panel.locator(".labkit-controls select").first).to_have_value("blue")  # the text set the dropdowns
-        save_screenshot(panel.locator(".labkit-controls"), "instruction_panel.png")
+        if lab.front_end == "jupyterlab":  # the README's pictures: one front-end, always the same one
+            save_screenshot(panel.locator(".labkit-controls"), "instruction_panel.png")
 
         first_frame = image.get_attribute("src")
-        handle = panel.locator(".labkit-step-slider .noUi-handle")
-        handle.press("ArrowRight")
-        handle.press("ArrowRight")
+        # a click halfway along the slider's track: step 2 of 0-4 (arrow keys work in JupyterLab,
+        # but Notebook 7 keeps them for its own shortcuts)
+        track = panel.locator(".labkit-step-slider .noUi-target").bounding_box()
+        page.mouse.click(track["x"] + track["width"] / 2, track["y"] + track["height"] / 2)
         expect(step_info).to_contain_text("step 2 of 4", timeout=RUN_TIMEOUT_MS)
         expect(step_info).to_contain_text("holding the blue flower")
         assert image.get_attribute("src") != first_frame, "moving the slider did not change the picture"
         assert page.get_by_text("Error displaying widget").count() == 0
-        save_screenshot(panel.locator(".labkit-replay"), "rollout_replay.png")
+        if lab.front_end == "jupyterlab":
+            save_screenshot(panel.locator(".labkit-replay"), "rollout_replay.png")
 
         panel.locator(".labkit-play button").first.click()  # play: the browser steps the slider on
         expect(step_info).to_contain_text("episode over: success", timeout=RUN_TIMEOUT_MS)
     except Exception as error:
         page.screenshot(path=str(tmp_path / "failure.png"))
         raise AssertionError(f"{error}\npage errors: {errors}\nscreenshot: {tmp_path / 'failure.png'}\n"
-                             f"JupyterLab log:\n{lab.log_tail()}") from error
+                             f"{lab.front_end} log:\n{lab.log_tail()}") from error
     finally:
         page.close()
-    assert all((SCREENSHOTS / name).stat().st_size > 0 for name in ("instruction_panel.png", "rollout_replay.png"))
+    if lab.front_end == "jupyterlab":
+        assert all((SCREENSHOTS / name).stat().st_size > 0 for name in ("instruction_panel.png", "rollout_replay.png"))
 
