@@ -104,6 +104,16 @@ def _rollout(argv: list[str]) -> int:
     return 0
 
 
+def _shard(text: str) -> tuple[int, int]:
+    """``K/N`` -> (K, N), with 0 <= K < N."""
+    from labkit.demos import check_shard
+
+    try:
+        return check_shard(tuple(int(part) for part in text.split("/", 1)) if text.count("/") == 1 else None)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected K/N with 0 <= K < N (e.g. 0/3), got {text!r}") from None
+
+
 def _collect(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m labkit collect",
@@ -116,13 +126,21 @@ def _collect(argv: list[str]) -> int:
     parser.add_argument("--distractors", type=int, default=1, help="distractors per scene (default: %(default)s)")
     parser.add_argument("--image-size", type=_image_size, default=(128, 256), metavar="HxW",
                         help="camera image size (default: 128x256)")
+    parser.add_argument("--shard", type=_shard, default=(0, 1), metavar="K/N",
+                        help="collect only shard K of N (attempts K, K+N, ...), e.g. one job of a Slurm array")
+    parser.add_argument("--merge", nargs="+", metavar="FOLDER",
+                        help="join the folders of shards 0..N-1 into --out instead of collecting")
     args = parser.parse_args(argv)
     from labkit.demos import DemoFormatError, SettingsMismatchError, collect
+    from labkit.shards import merge_shards
 
     try:
-        collect(args.out, args.n, seed=args.seed, workers=args.workers, n_distractors=args.distractors,
-                image_size=args.image_size)
-    except (SettingsMismatchError, DemoFormatError, FileExistsError, ValueError) as error:
+        if args.merge:
+            print(f"merged {len(args.merge)} shards into {merge_shards(args.merge, args.out)}")
+        else:
+            collect(args.out, args.n, seed=args.seed, workers=args.workers, n_distractors=args.distractors,
+                    image_size=args.image_size, shard=args.shard)
+    except (SettingsMismatchError, DemoFormatError, FileExistsError, FileNotFoundError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
     return 0

@@ -63,6 +63,7 @@ __all__ = [
     "DemoFormatError",
     "SettingsMismatchError",
     "WorkersDiedError",
+    "check_shard",
     "collect",
     "collect_demos",
     "episode_seed",
@@ -229,6 +230,7 @@ class CollectionSummary:
     new_failed: int = 0
     worker_peak_rss_mib: list[float] = field(default_factory=list)
     failures: dict[int, str] = field(default_factory=dict)
+    shard: tuple[int, int] = (0, 1)
 
     @property
     def demos_per_s(self) -> float:
@@ -239,8 +241,10 @@ class CollectionSummary:
     def line(self) -> str:
         """Totals of the folder: the same whether the data was collected now or resumed."""
         state = "complete" if self.complete else f"incomplete, run again to resume ({self.kept}/{self.n})"
-        return (f"{self.path}: {self.kept} demos kept, {self.failed} failed attempt(s) dropped, "
-                f"attempts 0..{self.attempts - 1} ({state})")
+        index, count = self.shard
+        walked = (f"attempts 0..{self.attempts - 1}" if count == 1 else
+                  f"shard {index}/{count}: attempts {index}, {index + count}, ... below {self.attempts}")
+        return f"{self.path}: {self.kept} demos kept, {self.failed} failed attempt(s) dropped, {walked} ({state})"
 
     def timing_line(self) -> str:
         """This call's work and speed (varies run to run)."""
@@ -358,7 +362,8 @@ def collect_demos(path: str | Path, n: int, seed: int = 0, workers: int = 1, n_d
 
 
 def collect(path: str | Path, n: int, seed: int = 0, workers: int = 1, n_distractors: int = 1,
-            *, max_attempts: int | None = None, **env_kwargs: Any) -> CollectionSummary:
+            *, max_attempts: int | None = None, shard: tuple[int, int] = (0, 1),
+            **env_kwargs: Any) -> CollectionSummary:
     """Algorithm 1: keep the first ``n`` successful oracle attempts in ``path``; resumable.
 
     Writes files only (the command line uses it: no need to load 1.3 GB at the end).
@@ -374,6 +379,9 @@ def collect(path: str | Path, n: int, seed: int = 0, workers: int = 1, n_distrac
             guard for them, and code piped to ``python -`` works too.
         n_distractors: distractors per scene (0 to :data:`labkit.env.MAX_DISTRACTORS`).
         max_attempts: stop after this many new attempts (a time box); run again to resume.
+        shard: ``(K, N)``: only attempts K, K + N, K + 2N, ... (one job of an array on a cluster),
+            keeping its share, ceil(n / N) successes; :func:`labkit.shards.merge_shards` joins the
+            N folders into the dataset one unsharded run would have made.
         **env_kwargs: ``image_size``, ``action_budget``, ``move_step_budget`` of :class:`PutInEnv`.
 
     Prints one stable summary line to stdout and the progress bar and timing to stderr, and
@@ -384,6 +392,8 @@ def collect(path: str | Path, n: int, seed: int = 0, workers: int = 1, n_distrac
         raise ValueError(f"n (episodes to keep) must be a positive integer, got {n!r}")
     if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    index, count = check_shard(shard)
+    share = -(-int(n) // count)  # this shard's successes: ceil(n / N)
     folder = Path(path)
     settings = collection_settings(seed, n_distractors, env_kwargs)
     folder.mkdir(parents=True, exist_ok=True)
@@ -398,33 +408,39 @@ def collect(path: str | Path, n: int, seed: int = 0, workers: int = 1, n_distrac
         if old["n"] > n:
             raise ValueError(f"{folder} was collected for n={old['n']} episodes; n may grow on resume but "
                              f"not shrink (got n={n}): load it with DemoDataset, or use a new folder")
+        if tuple(old.get("shard", (0, 1))) != (index, count):
+            raise SettingsMismatchError(f"{folder} holds shard {_shard_text(old.get('shard', (0, 1)))}, this run asks "
+                                        f"for shard {_shard_text((index, count))}; use a folder per shard")
     elif any(folder.iterdir()):
         raise FileExistsError(f"{folder} is not empty and has no {META_FILE}: not a demonstration folder; "
                               "give an empty or new folder")
     _remove_stale_temporaries(folder)
     kept, failed = _kept_on_disk(folder), _read_failed(folder)
-    _write_json_atomic(meta_path, {"settings": settings, "n": int(n), "complete": False,
-                                   "labkit_version": __version__})
+    meta = {"settings": settings, "n": int(n), "labkit_version": __version__}
+    if count > 1:
+        meta["shard"] = [index, count]
+    _write_json_atomic(meta_path, {**meta, "complete": False})
 
     plan_kept: list[int] = []
-    attempt = 0
+    attempt = index
 
     def todo() -> Iterator[int]:
-        """Attempts not yet decided on disk, in order (endless: the consumer stops it)."""
-        k = 0
+        """Attempts of this shard not yet decided on disk, in order (endless: the consumer stops it)."""
+        k = index
         while True:
             if k not in kept and k not in failed:
                 yield k
-            k += 1
+            k += count
 
     # walk attempts in order; decided ones come from disk, the rest from the workers
     start = time.perf_counter()
     rss: dict[int, float] = {}
     new_attempts = new_failed = 0
     results = None
-    bar = progress(total=n, desc="collecting demos", unit="demo")
+    bar = progress(total=share, desc="collecting demos" if count == 1 else f"collecting shard {index}/{count}",
+                   unit="demo")
     try:
-        while len(plan_kept) < n:
+        while len(plan_kept) < share:
             if attempt in kept:
                 plan_kept.append(attempt)
                 bar.update(1)
@@ -447,26 +463,41 @@ def collect(path: str | Path, n: int, seed: int = 0, workers: int = 1, n_distrac
                     new_failed += 1
                     _write_failed(folder, failed, int(seed))
                     bar.set_postfix_str(f"{len(failed)} failed")
-            attempt += 1
+            attempt += count
     finally:
         if results is not None:
             results.close()  # stops the workers
         bar.close()
     seconds = time.perf_counter() - start
-    complete = len(plan_kept) == n
+    complete = len(plan_kept) == share
     if complete:
         _discard_beyond(folder, plan_kept[-1], kept, failed, int(seed))
-        _write_json_atomic(meta_path, {"settings": settings, "n": int(n), "complete": True,
-                                       "labkit_version": __version__})
+        _write_json_atomic(meta_path, {**meta, "complete": True})
     summary = CollectionSummary(
-        path=str(path), n=int(n), kept=len(plan_kept), failed=sum(1 for k in failed if k < attempt),
+        path=str(path), n=share, kept=len(plan_kept), failed=sum(1 for k in failed if k < attempt),
         attempts=attempt, new_attempts=new_attempts, new_failed=new_failed, seconds=seconds,
         workers=int(workers), complete=complete, worker_peak_rss_mib=sorted(rss.values()),
-        failures={k: v for k, v in sorted(failed.items()) if k < attempt},
+        failures={k: v for k, v in sorted(failed.items()) if k < attempt}, shard=(index, count),
     )
     print(summary.line())
     note(summary.timing_line())
     return summary
+
+
+def check_shard(shard: Any) -> tuple[int, int]:
+    """``(K, N)`` with 0 <= K < N, or a ValueError that says what a shard is."""
+    try:
+        index, count = (int(v) for v in shard)
+        valid = 0 <= index < count and all(not isinstance(v, bool) and float(v) == int(v) for v in shard)
+    except (TypeError, ValueError):
+        valid = False
+    if not valid:
+        raise ValueError(f"shard must be (K, N) with 0 <= K < N (shard K of N, e.g. 0/3, 1/3, 2/3), got {shard!r}")
+    return index, count
+
+
+def _shard_text(shard: Any) -> str:
+    return f"{shard[0]}/{shard[1]}"
 
 
 def _discard_beyond(folder: Path, last: int, kept: set[int], failed: dict[int, str], seed: int) -> None:
