@@ -8,6 +8,7 @@ executed). Each command's options: ``--help``.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 
@@ -171,6 +172,8 @@ def _train(argv: list[str]) -> int:
     result = train(args.config, args.data, epochs=args.epochs, eval_every=args.eval_every,
                    eval_episodes=args.eval_episodes, seed=args.seed, out=args.out, recipe=args.recipe,
                    n_distractors=args.distractors)
+    if os.environ.get("RANK", "0") != "0":  # under torchrun only rank 0 speaks (labkit.distributed)
+        return 0
     for epoch, rate in result.success_history:
         print(f"epoch {epoch}: validation success {rate:.2f}")
     print(f"checkpoints: {args.out}/last.pt, {args.out}/best.pt")

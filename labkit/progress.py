@@ -18,10 +18,13 @@ from tqdm import tqdm
 __all__ = ["progress", "note"]
 
 
-def progress(total: int, desc: str, initial: int = 0, unit: str = "it") -> tqdm:
-    """A text progress bar on stderr; use it as a context manager and call ``.update(k)``."""
+def progress(total: int, desc: str, initial: int = 0, unit: str = "it", shown: bool = True) -> tqdm:
+    """A text progress bar on stderr; use it as a context manager and call ``.update(k)``.
+
+    ``shown=False``: a bar that prints nothing (the other processes of a torchrun training).
+    """
     return tqdm(total=total, desc=desc, initial=initial, unit=unit, file=sys.stderr,
-                dynamic_ncols=False, ncols=88, leave=True)
+                dynamic_ncols=False, ncols=88, leave=True, disable=not shown)
 
 
 def note(message: str) -> None:

@@ -27,7 +27,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from labkit import distributed
 from labkit.atomic import write_text
+from labkit.distributed import Group
 from labkit.evaluation import VALIDATION_SEED, evaluate
 from labkit.policy import CheckpointError, Policy, PolicyConfig, bc_loss, get_config, load_policy, normalize_pos
 from labkit.progress import progress
@@ -156,6 +158,7 @@ def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_e
     ds = _dataset(data, (config if isinstance(config, PolicyConfig) else get_config(config)).frames)
     config = trained_config(config, recipe, ds.image_size)
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    group, dev = distributed.join(dev, recipe.batch_size)  # under torchrun: this process's rank and device
     torch.manual_seed(seed)
     policy = Policy(config).to(dev)
     optimizer = torch.optim.Adam(_parameter_groups(policy, recipe), lr=recipe.lr, **_adam_options(dev))
@@ -170,21 +173,24 @@ def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_e
         start_epoch, history, best = _resume(out_dir / "last.pt", settings, policy, optimizer, schedule)
     language = policy.language.encode(ds.instructions).to(dev)  # frozen: every instruction encoded once
     use_bf16 = recipe.precision == "bf16" or (recipe.precision == "auto" and bf16_available(dev))
-    bar = progress(total=epochs, desc=f"train {config.name}", initial=start_epoch, unit="epoch")
+    model = policy if group.size == 1 else torch.nn.parallel.DistributedDataParallel(policy)
+    bar = progress(total=epochs, desc=f"train {config.name}", initial=start_epoch, unit="epoch", shown=group.main)
     for epoch in range(start_epoch + 1, epochs + 1):
-        record = _train_epoch(policy, optimizer, schedule, ds, language, recipe, epoch, seed, dev, use_bf16)
-        if eval_every and (epoch % eval_every == 0 or epoch == epochs):
+        record = _train_epoch(model, optimizer, schedule, ds, language, recipe, epoch, seed, dev, use_bf16, group)
+        if eval_every and (epoch % eval_every == 0 or epoch == epochs) and group.main:
             record.update(_validate(policy, eval_episodes, n_distractors, {int(s) for s in ds.seeds}, dev))
             if best is None or record["success_rate"] >= best:  # a tie goes to the later, more trained one
                 best = record["success_rate"]
                 if out_dir is not None:
                     policy.save(out_dir / "best.pt", extra={"epoch": epoch, "success_rate": best, "settings": settings})
         history.append(record)
-        if out_dir is not None:
+        if out_dir is not None and group.main:
             _save_run(out_dir, policy, optimizer, schedule, settings, history, best, finished=epoch == epochs)
+        group.barrier()  # the others wait while rank 0 validates and saves
         bar.update(1)
         bar.set_postfix(loss=f"{record['loss']:.4f}", **({"success": record["success_rate"]} if "success_rate" in record else {}))
     bar.close()
+    distributed.leave(group)
     policy.cpu().eval()
     return TrainResult(policy=policy, history=history, best_success=best, out=out_dir)
 
@@ -194,29 +200,41 @@ def _adam_options(device: torch.device) -> dict[str, Any]:
     return {"fused": True} if device.type in ("cpu", "cuda") else {}
 
 
-def _train_epoch(policy: Policy, optimizer, schedule, ds, language: torch.Tensor, recipe: Recipe, epoch: int,
-                 seed: int, dev: torch.device, use_bf16: bool) -> dict[str, Any]:
-    """One pass over the transitions in a seeded order; the epoch's mean loss terms and its time."""
+def _train_epoch(model, optimizer, schedule, ds, language: torch.Tensor, recipe: Recipe, epoch: int,
+                 seed: int, dev: torch.device, use_bf16: bool, group: Group = Group()) -> dict[str, Any]:
+    """One pass over the transitions in a seeded order; the epoch's mean loss terms and its time.
+
+    ``model``: the Policy, or the DistributedDataParallel around it; each of ``group``'s processes
+    trains on its share of every batch (every process draws the same order).
+    """
     started = time.perf_counter()
-    policy.train()
+    policy = getattr(model, "module", model)  # the Policy inside DistributedDataParallel
+    model.train()
     order = np.random.default_rng([seed, epoch]).permutation(len(ds))
     sums = {"loss": 0.0, "pos": 0.0, "rot": 0.0, "release": 0.0}
     for first in range(0, len(ds), recipe.batch_size):
-        batch = ds.batch(order[first:first + recipe.batch_size], image_size=policy.config.image_size)
+        whole = order[first:first + recipe.batch_size]
+        if len(whole) < group.size:  # a last batch too small to give each process a transition
+            continue
+        batch = ds.batch(group.share(whole), image_size=policy.config.image_size)
         batch = {k: v.to(dev) for k, v in batch.items()}
         batch["language"] = language[batch["episode"]]
         batch["pos"] = normalize_pos(batch["pos"])  # the loss compares positions in workspace units
         with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=use_bf16):
-            pred = policy(batch)
+            pred = model(batch)
         loss, terms = bc_loss({k: v.float() for k, v in pred.items()}, batch, policy.config.loss_weights)
         optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        mine = len(batch["pos"])
+        # DDP averages the processes' gradients: weighted so, they are the gradient of the batch's mean
+        (loss if group.size == 1 else loss * (mine * group.size / len(whole))).backward()
         optimizer.step()
         schedule.step()
-        share = len(batch["pos"]) / len(ds)
-        sums["loss"] += loss.item() * share
-        for k, v in terms.items():
-            sums[k] += v.item() * share
+        share = mine / len(ds)
+        values = [loss.item() * share] + [v.item() * share for v in terms.values()]
+        if group.size > 1:  # the batch's terms, summed over the processes' shares
+            values = group.sum(torch.tensor(values, dtype=torch.float64)).tolist()
+        for k, v in zip(["loss", *terms], values):
+            sums[k] += v
     return {"epoch": epoch, **{k: round(v, 6) for k, v in sums.items()}, "lr": schedule.get_last_lr()[0],
             "train_s": round(time.perf_counter() - started, 2)}
 
