@@ -147,7 +147,7 @@ def bench_train(config: str = "ours", recipes: tuple[str, ...] = ("paper", "cpu"
     from torch.utils.flop_counter import FlopCounterMode
 
     from labkit.policy import Policy, get_config
-    from labkit.training import _adam_options, _parameter_groups, bf16_available, get_recipe
+    from labkit.training import _adam_options, _parameter_groups, get_recipe, uses_bf16
 
     rows = []
     peaks = {"float32": matmul_gflops(dtype="float32"), "bfloat16": matmul_gflops(dtype="bfloat16")}
@@ -158,7 +158,7 @@ def bench_train(config: str = "ours", recipes: tuple[str, ...] = ("paper", "cpu"
         optimizer = torch.optim.Adam(_parameter_groups(policy, recipe), lr=recipe.lr,
                                      **_adam_options(torch.device("cpu")))
         batch = _random_batch(cfg, recipe.batch_size, shrunk=True)
-        bf16 = recipe.precision == "bf16" or (recipe.precision == "auto" and bf16_available(torch.device("cpu")))
+        bf16 = uses_bf16(recipe, torch.device("cpu"))
         with FlopCounterMode(display=False) as counter:
             _train_step(policy, optimizer, batch, bf16)
         flops = counter.get_total_flops()

@@ -103,6 +103,16 @@ TOP_CAMERA = Camera(eye_m=(0.5, 0.0, 1.6), target_m=(0.5, 0.0, 0.0), up=(-1.0, 0
 #: Oblique, from the far side of the table looking back at the robot (like Ravens' front camera).
 FRONT_CAMERA = Camera(eye_m=(1.15, 0.0, 0.55), target_m=(0.45, 0.0, 0.03), up=(0.0, 0.0, 1.0), fov_deg=36.0)
 CAMERAS = {"top": TOP_CAMERA, "front": FRONT_CAMERA}
+
+
+def camera_matrices(cam: Camera, image_size: tuple[int, int]) -> tuple[list[float], list[float]]:
+    """pybullet's view and projection matrices of ``cam`` for (H, W) images: what the env renders
+    with and what :func:`labkit.viz.world_to_pixels` projects with (plain geometry, no simulation)."""
+    height, width = image_size
+    view = p.computeViewMatrix(cam.eye_m, cam.target_m, cam.up)
+    proj = p.computeProjectionMatrixFOV(cam.fov_deg, width / height, cam.near_m, cam.far_m)
+    return view, proj
+
 #: The renderer every image is made with (recorded with datasets: never mix renderers).
 RENDERER = "tiny_renderer"
 
@@ -292,7 +302,7 @@ class PutInEnv(gym.Env):
             }
         )
         self._client = p.connect(p.DIRECT)
-        self._views = {name: self._camera_matrices(cam) for name, cam in CAMERAS.items()}
+        self._views = {name: camera_matrices(cam, self.image_size) for name, cam in CAMERAS.items()}
         self._robot = -1
         self._items: dict[Item, int] = {}
         self._instruction: Instruction | None = None
@@ -587,12 +597,6 @@ class PutInEnv(gym.Env):
         return None
 
     # ----------------------------------------------------------------- observation
-
-    def _camera_matrices(self, cam: Camera) -> tuple[list[float], list[float]]:
-        height, width = self.image_size
-        view = p.computeViewMatrix(cam.eye_m, cam.target_m, cam.up, physicsClientId=self._client)
-        proj = p.computeProjectionMatrixFOV(cam.fov_deg, width / height, cam.near_m, cam.far_m, physicsClientId=self._client)
-        return view, proj
 
     def render_view(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """RGB (uint8 H×W×3) and semantic mask (uint8 H×W) from camera ``name``."""

@@ -131,9 +131,16 @@ def run_table2(demos: str | Path | None = None, results: str | Path = "data/resu
     return table
 
 
+def network_of(name: str) -> str:
+    """"paper" for the paper's network (no keypoints), "keypoints" for labkit's rows."""
+    from labkit.policy import PAPER_CONFIGS
+
+    return "paper" if name in PAPER_CONFIGS else "keypoints"
+
+
 def _row(name: str, dataset, settings: dict[str, Any], run_dir: Path, results: Path, dev: torch.device):
     """Train, validate and test one configuration; its results row (JSON) and the tested policy."""
-    from labkit.policy import PAPER_CONFIGS, load_policy
+    from labkit.policy import load_policy
     from labkit.training import train
 
     trained = train(name, dataset, epochs=settings["epochs"], eval_every=settings["eval_every"],
@@ -149,7 +156,7 @@ def _row(name: str, dataset, settings: dict[str, Any], run_dir: Path, results: P
     validation = [{"epoch": h["epoch"], "success_rate": h["success_rate"]} for h in history if "success_rate" in h]
     row = {
         "config": json.loads(json.dumps(policy.config.__dict__)),
-        "network": "paper" if name in PAPER_CONFIGS else "keypoints",
+        "network": network_of(name),
         "settings": settings,
         "success_best": trained.best_success,  # best validation success (what the paper's Table 2 reports)
         "success_final": test["success_rate"],  # the selected checkpoint on the held-out test episodes
@@ -209,7 +216,7 @@ def table_rows(table: dict[str, Any]) -> list[dict[str, Any]]:
         if row is None:
             continue
         low, high = success_interval(row["test_successes"], row["test_episodes"])
-        out.append({"config": name, "network": row.get("network", "paper" if name in PAPER_TABLE2 else "keypoints"),
+        out.append({"config": name, "network": row.get("network", network_of(name)),
                     "paper_best": PAPER_TABLE2.get(name), "success_best": row["success_best"],
                     "success_final": row["success_final"], "test": f"{row['test_successes']}/{row['test_episodes']}",
                     "interval": (low, high), "epochs": row["epochs"], "wall_min": round(row["wall_s"] / 60.0, 1),

@@ -237,10 +237,14 @@ class LanguageKeypoints(nn.Module):
         weights = torch.softmax(self.scores(language).masked_fill(~present.unsqueeze(1), -1e4), dim=-1)
         return weights, centroids
 
+    @staticmethod
+    def pool(weights: torch.Tensor, centroids: torch.Tensor) -> torch.Tensor:
+        """Keypoint k = Σ_id a_k(id)·c(id): (B, K, ids) weights and (B, ids, 2) centroids → (B, K, 2)."""
+        return torch.einsum("bki,bic->bkc", weights, centroids)
+
     def forward(self, masks: torch.Tensor, language: torch.Tensor) -> torch.Tensor:
         """(B, n, h, w) masks and (B, L) instruction vectors → (B, 2·K): (u, v) per query."""
-        weights, centroids = self.weights(masks, language)
-        return torch.einsum("bki,bic->bkc", weights, centroids).flatten(1)
+        return self.pool(*self.weights(masks, language)).flatten(1)
 
 
 def keypoint_terms(keypoints: torch.Tensor, ee_state: torch.Tensor, offsets: bool = False) -> torch.Tensor:
@@ -383,7 +387,7 @@ class Policy(nn.Module):
             _, masks = self._view(batch[f"rgb_{view}"], batch[f"seg_{view}"])
             weights, centroids = self.keypoints.weights(masks, batch["language"])
             out["weights"][view] = weights[0].numpy()
-            out["keypoints"][view] = torch.einsum("ki,ic->kc", weights[0], centroids[0]).numpy()
+            out["keypoints"][view] = LanguageKeypoints.pool(weights, centroids)[0].numpy()
         return out
 
     @torch.no_grad()

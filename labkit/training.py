@@ -83,6 +83,11 @@ def get_recipe(recipe: str | Recipe) -> Recipe:
     return RECIPES[recipe]
 
 
+def uses_bf16(recipe: Recipe, device: torch.device) -> bool:
+    """Whether a recipe trains under bf16 autocast on ``device`` ("auto": where it pays off)."""
+    return recipe.precision == "bf16" or (recipe.precision == "auto" and bf16_available(device))
+
+
 def bf16_available(device: torch.device) -> bool:
     """bf16 autocast pays off on CPUs with AMX/AVX-512-BF16 and on recent GPUs."""
     if device.type == "cuda":
@@ -172,7 +177,7 @@ def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_e
     if out_dir is not None and (out_dir / "last.pt").exists():
         start_epoch, history, best = _resume(out_dir / "last.pt", settings, policy, optimizer, schedule)
     language = policy.language.encode(ds.instructions).to(dev)  # frozen: every instruction encoded once
-    use_bf16 = recipe.precision == "bf16" or (recipe.precision == "auto" and bf16_available(dev))
+    use_bf16 = uses_bf16(recipe, dev)
     model = policy if group.size == 1 else torch.nn.parallel.DistributedDataParallel(policy)
     bar = progress(total=epochs, desc=f"train {config.name}", initial=start_epoch, unit="epoch", shown=group.main)
     for epoch in range(start_epoch + 1, epochs + 1):

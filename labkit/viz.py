@@ -378,15 +378,12 @@ def world_to_pixels(points_m: np.ndarray, view: str, image_size: tuple[int, int]
 
     The same camera matrices the simulator renders with (``labkit.env.CAMERAS``).
     """
-    import pybullet as p
-
-    from labkit.env import CAMERAS
+    from labkit.env import CAMERAS, camera_matrices
 
     if view not in CAMERAS:
         raise ValueError(f"view must be one of {', '.join(CAMERAS)}, got {view!r}")
-    cam, (h, w) = CAMERAS[view], image_size
-    view_m = np.array(p.computeViewMatrix(cam.eye_m, cam.target_m, cam.up)).reshape(4, 4).T
-    proj = np.array(p.computeProjectionMatrixFOV(cam.fov_deg, w / h, cam.near_m, cam.far_m)).reshape(4, 4).T
+    h, w = image_size
+    view_m, proj = (np.array(m).reshape(4, 4).T for m in camera_matrices(CAMERAS[view], image_size))
     points = np.atleast_2d(np.asarray(points_m, dtype=float))
     clip = (proj @ view_m @ np.c_[points, np.ones(len(points))].T).T
     ndc = clip[:, :3] / clip[:, 3:4]
