@@ -1,8 +1,16 @@
 """``python -m labkit <command>``: the course's long runs, outside a notebook.
 
-Commands: ``rollout`` (one oracle episode, headless, end to end), ``bench``
-(speed figures), ``notebooks`` (student copies from solutions/, optionally
-executed). Each command's options: ``--help``.
+Commands:
+
+* ``rollout``: one oracle episode, headless, end to end (a film strip with ``--save``);
+* ``collect``: Algorithm 1 into a folder, resumable, sharded with ``--shard``/``--merge``;
+* ``train``: behavioural cloning of a configuration on collected demonstrations (resumes);
+* ``evaluate``: a checkpoint's success rate on seeded episodes (distractors, look-alikes, wordings);
+* ``experiment``: ``table2`` (the paper's Table 2) or ``generalization`` (notebook 08's table);
+* ``bench``: speed figures (env, demos, train);
+* ``notebooks``: the student copies from solutions/, optionally executed.
+
+Each command's options: ``--help``.
 """
 
 from __future__ import annotations
@@ -20,6 +28,42 @@ def _image_size(text: str) -> tuple[int, int]:
     return h, w
 
 
+def _distractors(text: str) -> int | tuple[int, int]:
+    """``N`` or ``LOW-HIGH`` (a range drawn per episode)."""
+    try:
+        parts = [int(part) for part in text.split("-")]
+    except ValueError:
+        parts = []
+    if len(parts) == 1:
+        return parts[0]
+    if len(parts) == 2:
+        return parts[0], parts[1]
+    raise argparse.ArgumentTypeError(f"distractors is a count N or a range LOW-HIGH (e.g. 0-4), got {text!r}")
+
+
+def _task_options(parser: argparse.ArgumentParser, ranges: bool) -> None:
+    """What the episodes ask (labkit.tasks): distractors, look-alikes, wording, split."""
+    from labkit.tasks import DISTRACTOR_SAMPLERS, SPLITS, WORDINGS
+
+    parser.add_argument("--distractors", type=_distractors if ranges else int, default=1,
+                        help="distractors per scene, 0-4" + (", or a range LOW-HIGH drawn per episode" if ranges else "")
+                        + " (default: %(default)s)")
+    parser.add_argument("--lookalikes", action="store_const", const="lookalike", dest="distractor_sampler",
+                        default="random", help="distractors that share a color or a shape with the named object "
+                                               "or container")
+    parser.add_argument("--distractor-sampler", choices=DISTRACTOR_SAMPLERS, dest="distractor_sampler",
+                        help="random (default), lookalike (= --lookalikes), or mixed: either, even odds per episode")
+    parser.add_argument("--wording", choices=list(WORDINGS), default="template",
+                        help="template (default): the paper's sentence; seen: the wordings training may use; "
+                             "held-out: wordings no training uses")
+    parser.add_argument("--split", choices=list(SPLITS), default="all",
+                        help="which object x container pairs the episodes ask for (default: all)")
+
+
+def _task_kwargs(args: argparse.Namespace) -> dict:
+    return {"distractor_sampler": args.distractor_sampler, "wording": args.wording, "split": args.split}
+
+
 def _config_names() -> list[str]:
     from labkit.policy import CONFIGS
 
@@ -30,6 +74,12 @@ def _recipe_names() -> list[str]:
     from labkit.training import RECIPES
 
     return list(RECIPES)
+
+
+def _generalization_rows() -> tuple[str, ...]:
+    from labkit.generalization import ROW_NAMES
+
+    return ROW_NAMES
 
 
 def _table2_rows() -> tuple[str, ...]:
@@ -71,7 +121,7 @@ def _rollout(argv: list[str]) -> int:
     )
     parser.add_argument("--instruction", help="e.g. 'put the cyan star into the pink pan' (default: sampled)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--distractors", type=int, default=1)
+    _task_options(parser, ranges=False)
     parser.add_argument("--image-size", type=_image_size, default=(128, 256), metavar="HxW")
     parser.add_argument("--save", metavar="PNG", help="write both views of every step as a film strip")
     args = parser.parse_args(argv)
@@ -80,7 +130,7 @@ def _rollout(argv: list[str]) -> int:
     from labkit.oracle import run_episode
 
     try:
-        env = PutInEnv(n_distractors=args.distractors, image_size=args.image_size)
+        env = PutInEnv(n_distractors=args.distractors, image_size=args.image_size, **_task_kwargs(args))
         options = {"instruction": args.instruction} if args.instruction else None
         observations, actions, infos = run_episode(env, seed=args.seed, options=options)
     except (InstructionError, ValueError) as error:
@@ -124,7 +174,7 @@ def _collect(argv: list[str]) -> int:
     parser.add_argument("--out", default="data/demos", help="dataset folder (default: %(default)s)")
     parser.add_argument("--workers", type=int, default=1, help="processes (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="attempt k uses a seed from (seed, k) (default: %(default)s)")
-    parser.add_argument("--distractors", type=int, default=1, help="distractors per scene (default: %(default)s)")
+    _task_options(parser, ranges=True)
     parser.add_argument("--image-size", type=_image_size, default=(128, 256), metavar="HxW",
                         help="camera image size (default: 128x256)")
     parser.add_argument("--shard", type=_shard, default=(0, 1), metavar="K/N",
@@ -140,7 +190,7 @@ def _collect(argv: list[str]) -> int:
             print(f"merged {len(args.merge)} shards into {merge_shards(args.merge, args.out)}")
         else:
             collect(args.out, args.n, seed=args.seed, workers=args.workers, n_distractors=args.distractors,
-                    image_size=args.image_size, shard=args.shard)
+                    image_size=args.image_size, shard=args.shard, **_task_kwargs(args))
     except (SettingsMismatchError, DemoFormatError, FileExistsError, FileNotFoundError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
@@ -164,7 +214,8 @@ def _train(argv: list[str]) -> int:
     parser.add_argument("--epochs", type=int, help="default: the recipe's")
     parser.add_argument("--eval-every", type=int, help="epochs between validation rollouts (0: none)")
     parser.add_argument("--eval-episodes", type=int, default=40)
-    parser.add_argument("--distractors", type=int, default=1)
+    parser.add_argument("--distractors", type=_distractors,
+                        help="distractors of the validation rollouts (default: what the data's episodes had)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     from labkit.training import train
@@ -186,7 +237,7 @@ def _evaluate(argv: list[str]) -> int:
     parser.add_argument("--checkpoint", required=True)
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--seed", type=int, default=1234, help="episodes use seeds S, S+1, ...")
-    parser.add_argument("--distractors", type=int, default=1)
+    _task_options(parser, ranges=False)
     parser.add_argument("--json", metavar="OUT", help="also write the result as JSON")
     args = parser.parse_args(argv)
     import json
@@ -199,8 +250,12 @@ def _evaluate(argv: list[str]) -> int:
     except (FileNotFoundError, CheckpointError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    result = evaluate(policy, episodes=args.episodes, seed=args.seed, n_distractors=args.distractors,
-                      keep_rollouts=False)
+    try:
+        result = evaluate(policy, episodes=args.episodes, seed=args.seed, n_distractors=args.distractors,
+                          keep_rollouts=False, **_task_kwargs(args))
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     if args.json:
         from labkit.atomic import write_text
 
@@ -211,28 +266,42 @@ def _evaluate(argv: list[str]) -> int:
 
 def _experiment(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="python -m labkit experiment",
-                                     description="Reproduce the paper's Table 2: collect (or reuse) 1000 demos, train "
-                                                 "and test every row (the paper's network and labkit's keypoint "
-                                                 "rows), write data/results/table2.json.")
-    parser.add_argument("what", choices=["table2"])
-    parser.add_argument("--recipe", default="fast", choices=_recipe_names())
-    parser.add_argument("--epochs", type=int, help="default: the recipe's")
-    parser.add_argument("--eval-every", type=int, help="epochs between validation rollouts (default: the recipe's)")
-    parser.add_argument("--rows", default=",".join(_table2_rows()), help="comma-separated (default: %(default)s)")
-    parser.add_argument("--demos", help="demonstration folder (default: data/demos_64x128 for the fast recipe, "
+                                     description="table2: reproduce the paper's Table 2 (collect or reuse 1000 demos, "
+                                                 "train and test every row, write data/results/table2.json). "
+                                                 "generalization: train `ours` for crowded tables, look-alikes and "
+                                                 "other wordings, and on splits that hold combinations out; test "
+                                                 "100 held-out episodes per row (data/results/generalization.json).")
+    parser.add_argument("what", choices=["table2", "generalization"])
+    parser.add_argument("--recipe", default="fast", choices=_recipe_names(), help="table2 only")
+    parser.add_argument("--epochs", type=int, help="table2: default the recipe's")
+    parser.add_argument("--eval-every", type=int, help="table2: epochs between validation rollouts (default: the recipe's)")
+    parser.add_argument("--rows", help="comma-separated (default: every row; table2: "
+                                       f"{','.join(_table2_rows())}; generalization: {','.join(_generalization_rows())})")
+    parser.add_argument("--demos", help="table2: demonstration folder (default: data/demos_64x128 for the fast recipe, "
                                         "data/demos at 128x256)")
+    parser.add_argument("--baseline", metavar="CHECKPOINT",
+                        help="generalization: also test this checkpoint on the rows of the robust run")
     parser.add_argument("--results", default="data/results")
-    parser.add_argument("--runs", default="runs/table2", help="training run folders (default: %(default)s)")
+    parser.add_argument("--runs", help="training run folders (default: runs/table2 or runs/generalization)")
     parser.add_argument("--workers", type=int, default=2, help="collection processes (default: %(default)s)")
     parser.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
     args = parser.parse_args(argv)
-    from labkit.experiment import format_table, run_table2
-
+    rows = tuple(r.strip() for r in args.rows.split(",") if r.strip()) if args.rows else None
     try:
-        table = run_table2(demos=args.demos, results=args.results, runs=args.runs, recipe=args.recipe,
-                           epochs=args.epochs, eval_every=args.eval_every, workers=args.workers,
-                           rows=tuple(r.strip() for r in args.rows.split(",") if r.strip()), device=args.device)
-    except ValueError as error:
+        if args.what == "generalization":
+            from labkit.generalization import ROW_NAMES, format_results, run_generalization
+
+            table = run_generalization(results=args.results, runs=args.runs or "runs/generalization",
+                                       rows=rows or ROW_NAMES, workers=args.workers, baseline=args.baseline,
+                                       device=args.device)
+            print(format_results(table))
+            return 0
+        from labkit.experiment import TABLE2_ROWS, format_table, run_table2
+
+        table = run_table2(demos=args.demos, results=args.results, runs=args.runs or "runs/table2",
+                           recipe=args.recipe, epochs=args.epochs, eval_every=args.eval_every, workers=args.workers,
+                           rows=rows or TABLE2_ROWS, device=args.device)
+    except (ValueError, FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     print(format_table(table))

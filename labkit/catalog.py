@@ -115,7 +115,22 @@ class InstructionError(ValueError):
     """An instruction the task cannot carry out; the message says what is valid."""
 
 
-_SENTENCE = re.compile(r"^put the (?P<pick>.+?) into the (?P<place>.+?)$")
+#: The verbs and prepositions an instruction may use (documented in the README, "Wordings").
+VERBS: tuple[str, ...] = ("put", "place", "move", "drop")
+PREPOSITIONS: tuple[str, ...] = ("into", "in", "onto", "to")
+#: The two sentence forms; {verb}, {prep} from the lists above, {pick}/{place} an item's "color shape".
+SENTENCE_FORMS: tuple[str, ...] = ("{verb} the {pick} {prep} the {place}",
+                                   "pick up the {pick} and {verb} it {prep} the {place}")
+
+_VERB = "|".join(VERBS)
+_PREP = "|".join(PREPOSITIONS)
+_SENTENCE = re.compile(
+    rf"^(?:please )?(?:(?:{_VERB}) the (?P<pick>.+?)|pick up the (?P<picked>.+?) and (?:{_VERB}) it)"
+    rf" (?:{_PREP}) the (?P<place>.+?)(?: please)?$"
+)
+_WORDINGS_HELP = (f"'<verb> the <color> <object> <preposition> the <color> <container>' or "
+                  f"'pick up the <color> <object> and <verb> it <preposition> the <color> <container>', "
+                  f"<verb> one of {', '.join(VERBS)}, <preposition> one of {', '.join(PREPOSITIONS)}")
 
 
 def _did_you_mean(word: str, valid: tuple[str, ...]) -> str:
@@ -145,21 +160,32 @@ def _parse_phrase(phrase: str, colors: tuple[str, ...], shapes: tuple[str, ...],
 
 
 def parse_instruction(text: str) -> Instruction:
-    """Validate and parse ``"put the cyan star into the pink pan"``.
+    """Validate and parse ``"put the cyan star into the pink pan"``, or the same in other words.
 
-    Case, surrounding blanks, repeated spaces and a final period are forgiven.
-    Anything else that does not fit the template raises :class:`InstructionError`
-    naming the offending word and listing what is valid.
+    Accepted: the template and every sentence of :data:`SENTENCE_FORMS` ("place the cyan star in
+    the pink pan", "pick up the cyan star and drop it onto the pink pan"). Case, surrounding
+    blanks, repeated spaces, a leading or final "please" and a final period are forgiven. The
+    result is the canonical :class:`Instruction` whatever the wording. Anything else raises
+    :class:`InstructionError` naming the offending word and listing what is valid.
     """
     if not isinstance(text, str):
         raise InstructionError(f"an instruction is a string, got {type(text).__name__}")
     cleaned = " ".join(text.strip().lower().rstrip(".").split())
     match = _SENTENCE.match(cleaned)
     if match is None:
+        first = cleaned.split(" ", 1)[0]
+        hint = "" if first in (*VERBS, "pick", "please") else _did_you_mean(first, VERBS)
         raise InstructionError(
             f"{text!r} does not follow the template {TEMPLATE!r}, "
-            f"e.g. 'put the cyan star into the pink pan'."
+            f"e.g. 'put the cyan star into the pink pan'.{hint} Other wordings: {_WORDINGS_HELP}."
         )
-    pick = _parse_phrase(match["pick"], OBJECT_COLORS, OBJECT_SHAPES, "object")
+    picked = match["pick"] if match["pick"] is not None else match["picked"]
+    for phrase, role in ((picked, "object to move"), (match["place"], "container")):
+        if re.search(r"\b(and|or)\b|,", phrase):
+            raise InstructionError(
+                f"{text!r} names more than one {role} ({phrase!r}): an instruction moves one object into one "
+                f"container, e.g. 'put the cyan star into the pink pan'."
+            )
+    pick = _parse_phrase(picked, OBJECT_COLORS, OBJECT_SHAPES, "object")
     place = _parse_phrase(match["place"], CONTAINER_COLORS, CONTAINER_SHAPES, "container")
     return Instruction(pick=pick, place=place)

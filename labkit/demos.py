@@ -79,6 +79,9 @@ QUEUE_PER_WORKER = 2
 SHRINK_CHUNK = 500
 #: Env keyword arguments a dataset may be collected with (n_distractors is its own argument).
 ENV_SETTINGS = ("image_size", "action_budget", "move_step_budget")
+#: Task settings of the env (:mod:`labkit.tasks`) and their defaults; meta.json records one only when it
+#: differs from its default, so folders collected before these existed resume as they are.
+TASK_SETTINGS = {"distractor_sampler": "random", "wording": "template", "split": "all"}
 
 
 class SettingsMismatchError(ValueError):
@@ -99,16 +102,18 @@ GUARD_FIX = ('put the call under `if __name__ == "__main__":` (each process that
 
 def collection_settings(seed: int, n_distractors: int, env_kwargs: dict[str, Any]) -> dict[str, Any]:
     """Everything that decides what attempt k produces; a resumed run must match all of it."""
-    unknown = set(env_kwargs) - set(ENV_SETTINGS)
+    unknown = set(env_kwargs) - set(ENV_SETTINGS) - set(TASK_SETTINGS)
     if unknown:
-        raise TypeError(f"unknown env setting(s) {sorted(unknown)}; valid: n_distractors, {', '.join(ENV_SETTINGS)}")
+        raise TypeError(f"unknown env setting(s) {sorted(unknown)}; valid: n_distractors, "
+                        f"{', '.join((*ENV_SETTINGS, *TASK_SETTINGS))}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     env = PutInEnv(n_distractors=n_distractors, **env_kwargs)  # validates the values
     settings = {
         "format_version": FORMAT_VERSION,
         "seed": int(seed),
-        "n_distractors": env.n_distractors,
+        "n_distractors": list(env.n_distractors) if isinstance(env.n_distractors, tuple) else env.n_distractors,
+        **{key: getattr(env, key) for key, default in TASK_SETTINGS.items() if getattr(env, key) != default},
         "image_size": list(env.image_size),
         "action_budget": env.action_budget,
         "move_step_budget": env.move_step_budget,
@@ -129,7 +134,9 @@ def collection_settings(seed: int, n_distractors: int, env_kwargs: dict[str, Any
 def _env_kwargs(settings: dict[str, Any]) -> dict[str, Any]:
     kwargs = {key: settings[key] for key in ENV_SETTINGS}
     kwargs["image_size"] = tuple(kwargs["image_size"])
-    return {"n_distractors": settings["n_distractors"], **kwargs}
+    kwargs.update({key: settings.get(key, default) for key, default in TASK_SETTINGS.items()})
+    count = settings["n_distractors"]
+    return {"n_distractors": tuple(count) if isinstance(count, list) else count, **kwargs}
 
 
 def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
@@ -377,12 +384,14 @@ def collect(path: str | Path, n: int, seed: int = 0, workers: int = 1, n_distrac
         workers: processes rolling out attempts; the kept data does not depend on it. They do
             not run the calling script again, so a script needs no ``if __name__ == "__main__":``
             guard for them, and code piped to ``python -`` works too.
-        n_distractors: distractors per scene (0 to :data:`labkit.env.MAX_DISTRACTORS`).
+        n_distractors: distractors per scene (0 to :data:`labkit.env.MAX_DISTRACTORS`), or a
+            ``(low, high)`` range drawn per episode.
         max_attempts: stop after this many new attempts (a time box); run again to resume.
         shard: ``(K, N)``: only attempts K, K + N, K + 2N, ... (one job of an array on a cluster),
             keeping its share, ceil(n / N) successes; :func:`labkit.shards.merge_shards` joins the
             N folders into the dataset one unsharded run would have made.
-        **env_kwargs: ``image_size``, ``action_budget``, ``move_step_budget`` of :class:`PutInEnv`.
+        **env_kwargs: ``image_size``, ``action_budget``, ``move_step_budget`` of :class:`PutInEnv`,
+            and what the episodes ask (:mod:`labkit.tasks`): ``distractor_sampler``, ``wording``, ``split``.
 
     Prints one stable summary line to stdout and the progress bar and timing to stderr, and
     returns the figures.

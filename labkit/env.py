@@ -25,7 +25,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from labkit import catalog
+from labkit import catalog, tasks
 from labkit.assets import TABLE_X_RANGE_M, TABLE_Y_RANGE_M, AssetLibrary, ShapeInfo, asset_library
 from labkit.catalog import Instruction, Item
 from labkit.kinematics import HOME_JOINTS_RAD, ROBOT_BASE_POSE, inverse_kinematics
@@ -248,23 +248,27 @@ class PutInEnv(gym.Env):
     :func:`labkit.catalog.item_name`), ``ee_state`` ([1, 0] empty, [0, 1] holding).
     Action (``Dict``): ``pos`` (x, y, z metres, inside :data:`WORKSPACE_M`),
     ``rot`` (quaternion x, y, z, w; normalized here), ``release`` (0 or 1).
+
+    What each episode asks (:mod:`labkit.tasks`): ``n_distractors`` (a count, or a ``(low, high)``
+    range drawn per episode), ``distractor_sampler`` ("random", "lookalike", "mixed"), ``wording``
+    ("template", "seen", "held-out") and ``split`` (which object × container pairs, see
+    :data:`labkit.tasks.SPLITS`). ``info["instruction"]`` is the sentence as said.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
 
     def __init__(
         self,
-        n_distractors: int = 1,
+        n_distractors: int | tuple[int, int] = 1,
         image_size: tuple[int, int] = (128, 256),
         action_budget: int = DEFAULT_ACTION_BUDGET,
         move_step_budget: int = 480,
         render_mode: str | None = None,
+        distractor_sampler: str = "random",
+        wording: str = "template",
+        split: str = "all",
     ) -> None:
-        if not isinstance(n_distractors, (int, np.integer)) or not 0 <= n_distractors <= MAX_DISTRACTORS:
-            raise ValueError(
-                f"n_distractors must be an integer from 0 to {MAX_DISTRACTORS} "
-                f"(more do not fit on the table beside the object and container), got {n_distractors!r}"
-            )
+        n_distractors = tasks.check_task_settings(n_distractors, distractor_sampler, wording, split, MAX_DISTRACTORS)
         height, width = image_size
         if not (16 <= height <= 1024 and 16 <= width <= 1024):
             raise ValueError(f"image_size is (height, width), each 16..1024 pixels, got {image_size!r}")
@@ -273,14 +277,15 @@ class PutInEnv(gym.Env):
         for name, value in (("action_budget", action_budget), ("move_step_budget", move_step_budget)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name} must be a positive integer (a count, never a time), got {value!r}")
-        self.n_distractors = int(n_distractors)
+        self.n_distractors = n_distractors  # a count, or a (low, high) range drawn per episode
+        self.distractor_sampler, self.wording, self.split = distractor_sampler, wording, split
         self.image_size = (int(height), int(width))
         self.action_budget = int(action_budget)
         self.move_step_budget = int(move_step_budget)
         self.render_mode = render_mode
         self.assets: AssetLibrary = asset_library()
         self._grid_pitch_m = grid_pitch_m(max(self.assets.shapes[shape].radius_m for _, shape in catalog.ITEMS))
-        self._check_fits(self.n_distractors)
+        self._check_fits(n_distractors[1] if isinstance(n_distractors, tuple) else n_distractors)
         self._layout_restarts = 0
 
         image = spaces.Box(0, 255, (height, width, 3), np.uint8)
@@ -306,13 +311,18 @@ class PutInEnv(gym.Env):
         self._robot = -1
         self._items: dict[Item, int] = {}
         self._instruction: Instruction | None = None
+        self._sentence = ""
         self._action_count = 0
         self._last_obs: dict[str, np.ndarray] | None = None
 
     # ----------------------------------------------------------------- Gymnasium API
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        """Build a new scene; ``options`` may hold ``instruction`` and ``distractors``."""
+        """Build a new scene; ``options`` may hold ``instruction`` (in any wording) and ``distractors``.
+
+        Without an ``instruction`` the task, the distractors and the wording are drawn from the seed as
+        ``n_distractors``, ``distractor_sampler``, ``wording`` and ``split`` say (:mod:`labkit.tasks`).
+        """
         super().reset(seed=seed)
         options = dict(options or {})
         unknown = set(options) - {"instruction", "distractors"}
@@ -322,6 +332,9 @@ class PutInEnv(gym.Env):
         layout = self._sample_layout([instruction.pick, instruction.place, *distractors])
         self._build_scene(layout)
         self._instruction = instruction
+        # drawn last, so a seed builds the same scene whatever the wording
+        self._sentence = (str(options["instruction"]) if "instruction" in options
+                          else tasks.say(instruction, tasks.choose_wording(self.wording, self.np_random)))
         self._action_count = 0
         self._held: int | None = None
         self._constraint: int | None = None
@@ -383,6 +396,11 @@ class PutInEnv(gym.Env):
         if self._instruction is None:
             raise RuntimeError("call reset() first")
         return self._instruction
+
+    @property
+    def sentence(self) -> str:
+        """The current episode's instruction in the words it was given (what a policy reads)."""
+        return self._sentence
 
     def item_pose(self, item: Item) -> tuple[np.ndarray, np.ndarray]:
         """World position and (x, y, z, w) orientation of an item's base."""
@@ -450,25 +468,19 @@ class PutInEnv(gym.Env):
         if "instruction" in options:
             instruction = catalog.parse_instruction(options["instruction"])
         else:
-            objects = [i for i in catalog.ITEMS if not catalog.is_container(i)]
-            containers = [i for i in catalog.ITEMS if catalog.is_container(i)]
-            instruction = Instruction(
-                pick=objects[rng.integers(len(objects))], place=containers[rng.integers(len(containers))]
-            )
+            instruction = tasks.choose_instruction(self.split, rng)
+        if "distractors" not in options:
+            count = tasks.distractor_count(self.n_distractors, rng)
+            return instruction, tasks.choose_distractors(instruction, count, self.distractor_sampler, self.split, rng)
         taken = [instruction.pick, instruction.place]
-        if "distractors" in options:
-            distractors = [self._parse_item(name) for name in options["distractors"]]
-            if len(distractors) > MAX_DISTRACTORS:
-                raise ValueError(f"at most {MAX_DISTRACTORS} distractors fit on the table, got {len(distractors)}")
-            self._check_fits(len(distractors))
-            for item in distractors:
-                if item in taken:
-                    raise ValueError(f"{' '.join(item)!r} is named twice: each item appears at most once in a scene")
-                taken.append(item)
-        else:
-            pool = [i for i in catalog.ITEMS if i not in taken]
-            picks = rng.choice(len(pool), size=self.n_distractors, replace=False)
-            distractors = [pool[k] for k in sorted(picks)]
+        distractors = [self._parse_item(name) for name in options["distractors"]]
+        if len(distractors) > MAX_DISTRACTORS:
+            raise ValueError(f"at most {MAX_DISTRACTORS} distractors fit on the table, got {len(distractors)}")
+        self._check_fits(len(distractors))
+        for item in distractors:
+            if item in taken:
+                raise ValueError(f"{' '.join(item)!r} is named twice: each item appears at most once in a scene")
+            taken.append(item)
         return instruction, distractors
 
     @staticmethod
@@ -620,7 +632,7 @@ class PutInEnv(gym.Env):
 
     def _info(self, success: bool, failure: str | None, reached: bool, pos_error_m: float, steps: int) -> dict[str, Any]:
         return {
-            "instruction": self.instruction.text,
+            "instruction": self._sentence,
             "success": bool(success),
             "failure": failure,
             "holding": None if self.holding is None else " ".join(self.holding),

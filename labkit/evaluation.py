@@ -94,18 +94,22 @@ def rollout(env: PutInEnv, act: Callable[[list[dict[str, np.ndarray]], str], dic
     return Rollout(infos[0]["instruction"], seed, observations, actions, bool(info["success"]), info["failure"], infos)
 
 
-def evaluate(policy, episodes: int = 40, seed: int = 0, n_distractors: int = 1,
+def evaluate(policy, episodes: int = 40, seed: int = 0, n_distractors: int | tuple[int, int] = 1,
              exclude_seeds: set[int] | None = None, keep_rollouts: bool = True,
-             env: PutInEnv | None = None) -> dict[str, Any]:
+             env: PutInEnv | None = None, *, distractor_sampler: str = "random", wording: str = "template",
+             split: str = "all") -> dict[str, Any]:
     """Roll ``policy`` out on seeds ``seed, seed+1, …`` (skipping ``exclude_seeds``).
 
-    Returns ``success_rate``, ``successes``, ``episodes``, ``seeds`` and (unless
+    The episodes ask what ``n_distractors``, ``distractor_sampler``, ``wording`` and ``split`` say
+    (:mod:`labkit.tasks`; ignored when an ``env`` is given: its own settings are used). Returns
+    ``success_rate``, ``successes``, ``episodes``, ``seeds``, those four settings and (unless
     ``keep_rollouts`` is false) the :class:`Rollout` of every episode.
     """
-    if episodes < 1:
-        raise ValueError(f"episodes must be at least 1, got {episodes}")
+    if isinstance(episodes, bool) or not isinstance(episodes, (int, np.integer)) or episodes < 1:
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     own_env = env is None
-    env = env or PutInEnv(n_distractors=n_distractors, image_size=policy_observation_size(policy))
+    env = env or PutInEnv(n_distractors=n_distractors, image_size=policy_observation_size(policy),
+                          distractor_sampler=distractor_sampler, wording=wording, split=split)
     exclude = exclude_seeds or set()
     seeds, s = [], seed
     while len(seeds) < episodes:
@@ -117,10 +121,17 @@ def evaluate(policy, episodes: int = 40, seed: int = 0, n_distractors: int = 1,
         env.close()
     successes = sum(r.success for r in results)
     out: dict[str, Any] = {"success_rate": successes / episodes, "successes": successes, "episodes": episodes,
-                           "seed": seed, "seeds": seeds, "n_distractors": n_distractors}
+                           "seed": seed, "seeds": seeds, **task_settings(env)}
     if keep_rollouts:
         out["rollouts"] = results
     return out
+
+
+def task_settings(env: PutInEnv) -> dict[str, Any]:
+    """What an env's episodes ask, as JSON: n_distractors (a count or [low, high]), sampler, wording, split."""
+    count = env.n_distractors
+    return {"n_distractors": list(count) if isinstance(count, tuple) else count,
+            "distractor_sampler": env.distractor_sampler, "wording": env.wording, "split": env.split}
 
 
 def target_errors(policy, episodes: int = 20, seed: int = VALIDATION_SEED, n_distractors: int = 1,

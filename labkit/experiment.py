@@ -175,7 +175,7 @@ def _row(name: str, dataset, settings: dict[str, Any], run_dir: Path, results: P
         "wall_s": round(sum(h.get("train_s", 0.0) + h.get("eval_s", 0.0) for h in history) + test_s, 1),
         "device": device_name(dev),
         "demo_seed": settings["seed"],
-        "failures": _keep_failures(test["rollouts"], results / "failures", name),
+        "failures": _keep_failures(test["rollouts"], results / "failures", name, policy),
     }
     return row, policy
 
@@ -190,20 +190,49 @@ def same_config(stored: dict[str, Any], config) -> bool:
         return False
 
 
-def _keep_failures(rollouts, folder: Path, name: str) -> list[str]:
+def _keep_failures(rollouts, folder: Path, name: str, policy=None) -> list[str]:
     """Save the first few failed test rollouts (for the failure-case pictures); their file names.
 
-    The row's files from an earlier run are removed first, so the folder holds this run's only.
+    With a keypoint ``policy``, each file gets its :func:`explain_rollout` beside it
+    (``<file>.explain.json``), so the pictures can be drawn without the run's checkpoint. The
+    row's files from an earlier run are removed first, so the folder holds this run's only.
     """
     folder.mkdir(parents=True, exist_ok=True)
-    for stale in folder.glob(f"{name}_seed*.npz"):
+    for stale in [*folder.glob(f"{name}_seed*.npz"), *folder.glob(f"{name}_seed*.explain.json")]:
         stale.unlink()
     kept = []
     for r in [r for r in rollouts if not r.success][:FAILURES_KEPT]:
         path = folder / f"{name}_seed{r.seed}.npz"
         r.save(path)
+        if policy is not None and policy.keypoints is not None:
+            save_explanation(explain_rollout(policy, r), explanation_path(path))
         kept.append(path.name)
     return kept
+
+
+def explanation_path(failure: str | Path) -> Path:
+    """Where the explanation of a kept failure is stored: beside it, ``<name>.explain.json``."""
+    failure = Path(failure)
+    return failure.with_name(failure.stem + ".explain.json")
+
+
+def save_explanation(explanations: list[dict[str, Any]], path: str | Path) -> Path:
+    """:func:`explain_rollout`'s output as JSON (atomic): keypoints and weights per view, per action."""
+    plain = [{"keypoints": {v: np.asarray(k).round(5).tolist() for v, k in e["keypoints"].items()},
+              "weights": {v: np.asarray(w).round(5).tolist() for v, w in e["weights"].items()},
+              "image_size": list(e["image_size"])} for e in explanations]
+    write_text(path, json.dumps(plain) + "\n")
+    return Path(path)
+
+
+def load_explanation(path: str | Path) -> list[dict[str, Any]]:
+    """An explanation written by :func:`save_explanation`, as :func:`labkit.viz.explained_rollout` takes it."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no explanation at {path}: it is written when the experiment keeps the failure")
+    return [{"keypoints": {v: np.asarray(k) for v, k in e["keypoints"].items()},
+             "weights": {v: np.asarray(w) for v, w in e["weights"].items()},
+             "image_size": tuple(e["image_size"])} for e in json.loads(path.read_text())]
 
 
 def table_rows(table: dict[str, Any]) -> list[dict[str, Any]]:
@@ -264,7 +293,7 @@ def lookalikes(item: tuple[str, str], items) -> list[tuple[str, str]]:
     return [other for other in items if other != tuple(item) and (other[0] == item[0] or other[1] == item[1])]
 
 
-def first_wrong_move(rollout, n_distractors: int = 1) -> dict[str, Any] | None:
+def first_wrong_move(rollout, n_distractors: int = 1, **task: Any) -> dict[str, Any] | None:
     """The first move of a rollout that lands more than WRONG_MOVE_TOLERANCE_M from the oracle's target.
 
     The rollout is replayed in its scene (same seed, same actions: the simulator is deterministic)
@@ -272,19 +301,20 @@ def first_wrong_move(rollout, n_distractors: int = 1) -> dict[str, Any] | None:
     was wrong, else the step (0-based), the item the move was for, the error, the scene item nearest
     to where the tip went, and the look-alikes of the target (same color or shape) with the distance
     from the move to the midpoint between each and the target, the mark of a choice split between
-    them.
+    them. ``task``: the env's other task settings the rollout was made with (:mod:`labkit.tasks`:
+    ``distractor_sampler``, ``wording``, ``split``).
     """
     from labkit.catalog import parse_instruction
     from labkit.env import PutInEnv
     from labkit.oracle import ACTIONS_PER_EPISODE, waypoint
 
     size = tuple(np.asarray(rollout.observations[0]["rgb_top"]).shape[:2])
-    env = PutInEnv(n_distractors=n_distractors, image_size=size)
+    env = PutInEnv(n_distractors=n_distractors, image_size=size, **task)
     _, info = env.reset(seed=rollout.seed)
     named = parse_instruction(rollout.instruction)
     try:
         if info["instruction"] != rollout.instruction:
-            raise ValueError(f"seed {rollout.seed} with {n_distractors} distractor(s) is not this rollout's scene "
+            raise ValueError(f"seed {rollout.seed} with {n_distractors} distractor(s) {task or ''} is not this rollout's scene "
                              f"({info['instruction']!r}, not {rollout.instruction!r}); replay needs an episode of "
                              "labkit.evaluate (seeded scene, sampled instruction)")
         for t, action in enumerate(rollout.actions):
@@ -336,6 +366,11 @@ def load_failures(table: dict[str, Any], results: str | Path, row: str) -> list:
     from labkit.evaluation import Rollout
 
     return [Rollout.load(Path(results) / "failures" / name) for name in table["rows"][row]["failures"]]
+
+
+def load_explanations(table: dict[str, Any], results: str | Path, row: str) -> list[list[dict[str, Any]]]:
+    """The stored explanations of a row's kept failures, in :func:`load_failures` order (keypoint rows only)."""
+    return [load_explanation(explanation_path(Path(results) / "failures" / name)) for name in table["rows"][row]["failures"]]
 
 
 def expected_best(p: float, evaluations: int, episodes: int, trials: int = 20_000, seed: int = 0) -> float:

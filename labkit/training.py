@@ -151,11 +151,13 @@ def trained_config(config: str | PolicyConfig, recipe: Recipe, observation_size:
 
 def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_every: int | None = None,
           eval_episodes: int = 40, seed: int = 0, out: str | Path | None = None, recipe: str | Recipe = DEFAULT_RECIPE,
-          device: str | None = None, n_distractors: int = 1) -> TrainResult:
+          device: str | None = None, n_distractors: int | tuple[int, int] | None = None) -> TrainResult:
     """Behavioural cloning of ``config`` ("ours", "no_embedding", "no_stacking", …) on demonstrations ``data``.
 
     ``data``: a :class:`~labkit.demos.DemoDataset` or its folder. ``eval_every=0``: no rollouts.
     ``out``: a folder for checkpoints and history (resumes if it holds a run of the same settings).
+    Validation rollouts ask what the data's episodes asked (:func:`data_task`); ``n_distractors``
+    overrides their distractor count.
     """
     recipe = get_recipe(recipe)
     epochs = recipe.epochs if epochs is None else int(epochs)
@@ -169,9 +171,12 @@ def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_e
     optimizer = torch.optim.Adam(_parameter_groups(policy, recipe), lr=recipe.lr, **_adam_options(dev))
     total_steps = max(1, epochs * math.ceil(len(ds) / recipe.batch_size))
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=total_steps, eta_min=recipe.lr_min)
+    task = data_task(ds, n_distractors)
     settings = {"config": dataclasses.asdict(config), "recipe": dataclasses.asdict(recipe), "epochs": epochs,
                 "eval_every": eval_every, "eval_episodes": eval_episodes, "seed": seed,
-                "n_distractors": n_distractors, "data": _fingerprint(ds)}
+                "n_distractors": task["n_distractors"], "data": _fingerprint(ds)}
+    if any(task[key] != default for key, default in TASK_DEFAULTS.items()):
+        settings["validation_task"] = task
     out_dir = Path(out) if out is not None else None
     start_epoch, history, best = 0, [], None
     if out_dir is not None and (out_dir / "last.pt").exists():
@@ -183,7 +188,7 @@ def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_e
     for epoch in range(start_epoch + 1, epochs + 1):
         record = _train_epoch(model, optimizer, schedule, ds, language, recipe, epoch, seed, dev, use_bf16, group)
         if eval_every and (epoch % eval_every == 0 or epoch == epochs) and group.main:
-            record.update(_validate(policy, eval_episodes, n_distractors, {int(s) for s in ds.seeds}, dev))
+            record.update(_validate(policy, eval_episodes, task, {int(s) for s in ds.seeds}, dev))
             if best is None or record["success_rate"] >= best:  # a tie goes to the later, more trained one
                 best = record["success_rate"]
                 if out_dir is not None:
@@ -244,12 +249,27 @@ def _train_epoch(model, optimizer, schedule, ds, language: torch.Tensor, recipe:
             "train_s": round(time.perf_counter() - started, 2)}
 
 
-def _validate(policy: Policy, episodes: int, n_distractors: int, exclude: set[int], dev: torch.device) -> dict[str, Any]:
+#: The task settings of labkit 0.4's episodes (:mod:`labkit.tasks`); a run records others only.
+TASK_DEFAULTS = {"distractor_sampler": "random", "wording": "template", "split": "all"}
+
+
+def data_task(ds, n_distractors: int | tuple[int, int] | None = None) -> dict[str, Any]:
+    """What a dataset's episodes asked (its meta.json): distractors, sampler, wording, split.
+
+    Validation asks the same, so a run trained for crowded tables is selected on crowded tables.
+    """
+    stored = ds.meta.get("settings") or {}
+    count = stored.get("n_distractors", 1) if n_distractors is None else n_distractors
+    return {"n_distractors": tuple(count) if isinstance(count, list) else count,
+            **{key: stored.get(key, default) for key, default in TASK_DEFAULTS.items()}}
+
+
+def _validate(policy: Policy, episodes: int, task: dict[str, Any], exclude: set[int], dev: torch.device) -> dict[str, Any]:
     """Success rate over ``episodes`` validation rollouts (seeds from VALIDATION_SEED, never a demo's)."""
     started = time.perf_counter()
     policy.cpu()
-    result = evaluate(policy, episodes=episodes, seed=VALIDATION_SEED, n_distractors=n_distractors,
-                      exclude_seeds=exclude, keep_rollouts=False)
+    result = evaluate(policy, episodes=episodes, seed=VALIDATION_SEED, exclude_seeds=exclude, keep_rollouts=False,
+                      **task)
     policy.to(dev)
     return {"success_rate": result["success_rate"], "eval_s": round(time.perf_counter() - started, 2)}
 

@@ -515,7 +515,7 @@ class InstructionPanel(widgets.VBox):
         self.run_button.disabled = True
         try:
             result = roll_out(env, act_and_count, int(self.seed.value),
-                              options={"instruction": parse_instruction(self.text.value).text},
+                              options={"instruction": self.text.value},  # the policy reads the words as typed
                               max_actions=max_actions)
         finally:
             self.run_button.disabled = False

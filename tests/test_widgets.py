@@ -150,6 +150,19 @@ def test_a_loaded_policy_acts_at_its_own_image_size_until_the_budget():
     panel.close()
 
 
+def test_the_panel_takes_other_wordings_and_the_policy_reads_them_as_typed():
+    policy = ScriptedPolicy()
+    panel = InstructionPanel(policy, image_size=SMALL_IMAGES)
+    typed = "Pick up the red block and drop it in the green bowl"
+    rollout = panel.run(typed)
+    assert panel.error is None and rollout.instruction == typed
+    assert {c[1] for c in policy.calls} == {typed}
+    assert (panel.object_color.value, panel.object_shape.value) == ("red", "block")
+    panel.text.value = "shove the red block into the green bowl"
+    assert "Did you mean 'move'?" in panel.error and panel.run() is None
+    panel.close()
+
+
 def test_bad_panel_arguments_say_what_is_valid(tmp_path):
     with pytest.raises(ValueError, match="actor must be one of"):
         InstructionPanel(actor="policy")
