@@ -405,6 +405,53 @@ def collect(path: str | Path, n: int, seed: int = 0, workers: int = 1, n_distrac
     share = -(-int(n) // count)  # this shard's successes: ceil(n / N)
     folder = Path(path)
     settings = collection_settings(seed, n_distractors, env_kwargs)
+    meta = _open_folder(folder, settings, int(n), (index, count))
+    kept, failed = _kept_on_disk(folder), _read_failed(folder)
+
+    start = time.perf_counter()
+    rss: dict[int, float] = {}
+    plan_kept: list[int] = []
+    new_attempts = new_failed = 0
+    next_attempt = index
+    bar = progress(total=share, desc="collecting demos" if count == 1 else f"collecting shard {index}/{count}",
+                   unit="demo")
+    decisions = _decisions(folder, settings, int(seed), int(workers), (index, count), kept, failed, rss, max_attempts)
+    try:
+        for attempt, reason, new in decisions:
+            next_attempt = attempt + count
+            new_attempts += new
+            if reason is None:
+                kept.add(attempt)
+                plan_kept.append(attempt)
+                bar.update(1)
+            elif new:
+                failed[attempt] = reason
+                new_failed += 1
+                _write_failed(folder, failed, int(seed))
+                bar.set_postfix_str(f"{len(failed)} failed")
+            if len(plan_kept) == share:
+                break  # (else the attempt budget ran out: next_attempt is the first one left undecided)
+    finally:
+        decisions.close()  # stops the workers (attempts past the last success are not waited for)
+        bar.close()
+    complete = _finish(folder, meta, plan_kept, share, kept, failed, int(seed))
+    summary = CollectionSummary(
+        path=str(path), n=share, kept=len(plan_kept), failed=sum(1 for k in failed if k < next_attempt),
+        attempts=next_attempt, new_attempts=new_attempts, new_failed=new_failed, seconds=time.perf_counter() - start,
+        workers=int(workers), complete=complete, worker_peak_rss_mib=sorted(rss.values()),
+        failures={k: v for k, v in sorted(failed.items()) if k < next_attempt}, shard=(index, count),
+    )
+    print(summary.line())
+    note(summary.timing_line())
+    return summary
+
+
+def _open_folder(folder: Path, settings: dict[str, Any], n: int, shard: tuple[int, int]) -> dict[str, Any]:
+    """Make or reopen a dataset folder for these settings; its meta (written, marked unfinished).
+
+    A folder of other settings, of a larger ``n``, of another shard, or that is not a dataset is refused
+    with an error naming what differs; stale temporaries of a killed run are removed.
+    """
     folder.mkdir(parents=True, exist_ok=True)
     meta_path = folder / META_FILE
     if meta_path.exists():
@@ -417,80 +464,69 @@ def collect(path: str | Path, n: int, seed: int = 0, workers: int = 1, n_distrac
         if old["n"] > n:
             raise ValueError(f"{folder} was collected for n={old['n']} episodes; n may grow on resume but "
                              f"not shrink (got n={n}): load it with DemoDataset, or use a new folder")
-        if tuple(old.get("shard", (0, 1))) != (index, count):
+        if tuple(old.get("shard", (0, 1))) != shard:
             raise SettingsMismatchError(f"{folder} holds shard {_shard_text(old.get('shard', (0, 1)))}, this run asks "
-                                        f"for shard {_shard_text((index, count))}; use a folder per shard")
+                                        f"for shard {_shard_text(shard)}; use a folder per shard")
     elif any(folder.iterdir()):
         raise FileExistsError(f"{folder} is not empty and has no {META_FILE}: not a demonstration folder; "
                               "give an empty or new folder")
     _remove_stale_temporaries(folder)
-    kept, failed = _kept_on_disk(folder), _read_failed(folder)
-    meta = {"settings": settings, "n": int(n), "labkit_version": __version__}
-    if count > 1:
-        meta["shard"] = [index, count]
+    meta = {"settings": settings, "n": n, "labkit_version": __version__}
+    if shard[1] > 1:
+        meta["shard"] = list(shard)
     _write_json_atomic(meta_path, {**meta, "complete": False})
+    return meta
 
-    plan_kept: list[int] = []
-    attempt = index
+
+def _decisions(folder: Path, settings: dict[str, Any], seed: int, workers: int, shard: tuple[int, int],
+               kept: set[int], failed: dict[int, str], rss: dict[int, float],
+               max_attempts: int | None) -> Iterator[tuple[int, str | None, bool]]:
+    """This shard's attempts in order, each decided: (attempt, why it failed or None, whether it ran now).
+
+    Attempts already decided on disk (kept files, failed.json) are read, not rerun; the others come
+    from the workers, in order. It ends only when ``max_attempts`` new attempts have run and the next
+    one is undecided; otherwise the caller stops it, and closing it stops the workers.
+    """
+    index, count = shard
 
     def todo() -> Iterator[int]:
-        """Attempts of this shard not yet decided on disk, in order (endless: the consumer stops it)."""
+        """Attempts of this shard not yet decided, in order (endless: the pool pulls what it needs)."""
         k = index
         while True:
             if k not in kept and k not in failed:
                 yield k
             k += count
 
-    # walk attempts in order; decided ones come from disk, the rest from the workers
-    start = time.perf_counter()
-    rss: dict[int, float] = {}
-    new_attempts = new_failed = 0
     results = None
-    bar = progress(total=share, desc="collecting demos" if count == 1 else f"collecting shard {index}/{count}",
-                   unit="demo")
+    new = 0
+    attempt = index
     try:
-        while len(plan_kept) < share:
-            if attempt in kept:
-                plan_kept.append(attempt)
-                bar.update(1)
-            elif attempt in failed:
-                pass
+        while True:
+            if attempt in kept or attempt in failed:
+                yield attempt, failed.get(attempt) if attempt not in kept else None, False
             else:
-                if max_attempts is not None and new_attempts >= max_attempts:
-                    break
+                if max_attempts is not None and new >= max_attempts:
+                    return
                 if results is None:
-                    results = _attempt_results(todo(), _env_kwargs(settings), folder, int(seed), int(workers), rss)
+                    results = _attempt_results(todo(), _env_kwargs(settings), folder, seed, workers, rss)
                 k, reason = next(results)
-                assert k == attempt, (k, attempt)
-                new_attempts += 1
-                if reason is None:
-                    kept.add(k)
-                    plan_kept.append(k)
-                    bar.update(1)
-                else:
-                    failed[k] = reason
-                    new_failed += 1
-                    _write_failed(folder, failed, int(seed))
-                    bar.set_postfix_str(f"{len(failed)} failed")
+                assert k == attempt, (k, attempt)  # results come back in attempt order
+                new += 1
+                yield attempt, reason, True
             attempt += count
     finally:
         if results is not None:
-            results.close()  # stops the workers
-        bar.close()
-    seconds = time.perf_counter() - start
+            results.close()
+
+
+def _finish(folder: Path, meta: dict[str, Any], plan_kept: list[int], share: int, kept: set[int],
+            failed: dict[int, str], seed: int) -> bool:
+    """A run that kept its share: files past its last success removed, meta marked complete. Whether it is."""
     complete = len(plan_kept) == share
     if complete:
-        _discard_beyond(folder, plan_kept[-1], kept, failed, int(seed))
-        _write_json_atomic(meta_path, {**meta, "complete": True})
-    summary = CollectionSummary(
-        path=str(path), n=share, kept=len(plan_kept), failed=sum(1 for k in failed if k < attempt),
-        attempts=attempt, new_attempts=new_attempts, new_failed=new_failed, seconds=seconds,
-        workers=int(workers), complete=complete, worker_peak_rss_mib=sorted(rss.values()),
-        failures={k: v for k, v in sorted(failed.items()) if k < attempt}, shard=(index, count),
-    )
-    print(summary.line())
-    note(summary.timing_line())
-    return summary
+        _discard_beyond(folder, plan_kept[-1], kept, failed, seed)
+        _write_json_atomic(folder / META_FILE, {**meta, "complete": True})
+    return complete
 
 
 def check_shard(shard: Any) -> tuple[int, int]:

@@ -19,6 +19,7 @@ import contextlib
 import os
 import re
 from dataclasses import dataclass
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
@@ -95,10 +96,10 @@ class Camera:
     far_m: float = 4.0
 
 
-#: Top-down, nearly orthographic: high up with a narrow field; the robot is at the image top.
 #: Actions an episode may take before it is truncated (the oracle needs 4).
 DEFAULT_ACTION_BUDGET = 8
 
+#: Top-down, nearly orthographic: high up with a narrow field; the robot is at the image top.
 TOP_CAMERA = Camera(eye_m=(0.5, 0.0, 1.6), target_m=(0.5, 0.0, 0.0), up=(-1.0, 0.0, 0.0), fov_deg=18.0)
 #: Oblique, from the far side of the table looking back at the robot (like Ravens' front camera).
 FRONT_CAMERA = Camera(eye_m=(1.15, 0.0, 0.55), target_m=(0.45, 0.0, 0.03), up=(0.0, 0.0, 1.0), fov_deg=36.0)
@@ -141,6 +142,42 @@ def release_rule(release: int, held: Item | None, touched: Item | None) -> Item 
 
 #: How far (up or down) from the container's floor an object's base may rest and count as inside.
 INSIDE_Z_TOLERANCE_M = 0.025
+
+
+def validate_action(action: Any) -> tuple[np.ndarray, np.ndarray, bool]:
+    """An action checked and made canonical: (pos clipped to the workspace, unit quaternion, release).
+
+    Pure, like :func:`release_rule`: what :meth:`PutInEnv.step` accepts. Anything else raises
+    :class:`ActionError` saying what is valid.
+    """
+    if not isinstance(action, dict) or set(action) != {"pos", "rot", "release"}:
+        got = sorted(action) if isinstance(action, dict) else type(action).__name__
+        raise ActionError(f"an action is a dict with keys 'pos', 'rot', 'release'; got {got}")
+    pos = _action_vector(action["pos"], 3, "pos")
+    low, high = WORKSPACE_M[:, 0], WORKSPACE_M[:, 1]
+    if np.any(pos < low - 1e-6) or np.any(pos > high + 1e-6):
+        ranges = ", ".join(f"{a} in [{lo:g}, {hi:g}]" for a, lo, hi in zip("xyz", low, high))
+        raise ActionError(f"pos {np.round(pos, 4).tolist()} is outside the workspace ({ranges} metres)")
+    quat = _action_vector(action["rot"], 4, "rot")
+    norm = float(np.linalg.norm(quat))
+    if norm < 1e-6:
+        raise ActionError("rot is a zero quaternion; give (x, y, z, w) with a non-zero norm, e.g. (1, 0, 0, 0)")
+    release = np.asarray(action["release"])
+    if release.size != 1 or release.reshape(()).item() not in (0, 1):
+        raise ActionError(f"release must be 0 (keep the cup on) or 1 (drop what it holds), got {action['release']!r}")
+    return np.clip(pos, low, high), quat / norm, bool(release.reshape(()).item())
+
+
+def _action_vector(value: Any, size: int, name: str) -> np.ndarray:
+    try:
+        vec = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise ActionError(f"{name} must be {size} numbers, got {value!r}") from None
+    if vec.size != size:
+        raise ActionError(f"{name} must be {size} numbers, got {vec.size}")
+    if not np.all(np.isfinite(vec)):
+        raise ActionError(f"{name} must be finite, got {vec.tolist()}")
+    return vec
 
 
 def to_container_frame(obj_pos: np.ndarray, container_pos: np.ndarray, container_quat: np.ndarray) -> np.ndarray:
@@ -240,6 +277,158 @@ def render_item(item: Item, size_px: int = 96) -> np.ndarray:
     return np.asarray(rgba, dtype=np.uint8).reshape(size_px, size_px, 4)[:, :, :3].copy()
 
 
+def env_spaces(image_size: tuple[int, int]) -> tuple[spaces.Dict, spaces.Dict]:
+    """The observation and action spaces of :class:`PutInEnv` at ``image_size`` (H, W)."""
+    height, width = image_size
+    image = spaces.Box(0, 255, (height, width, 3), np.uint8)
+    mask = spaces.Box(0, catalog.NUM_SEMANTIC_IDS - 1, (height, width), np.uint8)
+    observation = spaces.Dict({"rgb_top": image, "rgb_front": image, "seg_top": mask, "seg_front": mask,
+                               "ee_state": spaces.Box(0.0, 1.0, (2,), np.float32)})
+    low, high = WORKSPACE_M[:, 0].astype(np.float32), WORKSPACE_M[:, 1].astype(np.float32)
+    action = spaces.Dict({"pos": spaces.Box(low, high, (3,), np.float32), "rot": spaces.Box(-1.0, 1.0, (4,), np.float32),
+                          "release": spaces.Discrete(2)})
+    return observation, action
+
+
+def _check_env_settings(image_size: Any, action_budget: Any, move_step_budget: Any, render_mode: Any) -> None:
+    """Refuse, with what is valid, an env setting :class:`PutInEnv` cannot run with."""
+    height, width = image_size
+    if not (16 <= height <= 1024 and 16 <= width <= 1024):
+        raise ValueError(f"image_size is (height, width), each 16..1024 pixels, got {image_size!r}")
+    if render_mode not in (None, "rgb_array"):
+        raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+    for name, value in (("action_budget", action_budget), ("move_step_budget", move_step_budget)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+            raise ValueError(f"{name} must be a positive integer (a count, never a time), got {value!r}")
+
+
+def sample_layout(items: list[Item], radii_m: list[float], grid_pitch_m_: float,
+                  rng: np.random.Generator) -> tuple[list[Placement], int]:
+    """Non-overlapping (x, y, yaw) for each item, drawn from ``rng``; always succeeds. Returns (layout, restarts).
+
+    The first attempt is the original rejection sampler, so every seed that ever built a scene builds
+    the same one. When an item finds no free spot the whole layout restarts, continuing the same
+    generator (the scene still follows from the seed alone), at most :data:`LAYOUT_RESTART_BUDGET`
+    times; then the items take distinct slots of a grid that holds them for sure.
+    """
+    for restart in range(LAYOUT_RESTART_BUDGET + 1):
+        layout = rejection_layout(items, radii_m, rng)
+        if layout is not None:
+            return layout, restart
+    return grid_layout(items, grid_pitch_m_, rng), LAYOUT_RESTART_BUDGET + 1
+
+
+def parse_item(name: str) -> Item:
+    """``"yellow bowl"`` → ("yellow", "bowl"): a catalog item by name, any case."""
+    for item in catalog.ITEMS:
+        if name.strip().lower() == f"{item[0]} {item[1]}".lower():
+            return item
+    raise ValueError(f"unknown item {name!r}; an item is '<color> <shape>' from labkit.catalog.ITEMS, e.g. 'yellow bowl'")
+
+
+# --------------------------------------------------------------------------- the scene in pybullet
+
+
+@dataclass(frozen=True)
+class SceneBodies:
+    """The pybullet bodies of one episode's scene, and the map from body ids to semantic ids."""
+
+    robot: int
+    tip_link: int
+    items: dict[Item, int]
+    seg_lut: np.ndarray  # body id + 1 -> semantic id (background 0 for the table and the void)
+
+
+def build_scene(client: int, assets: AssetLibrary, layout: list[Placement]) -> SceneBodies:
+    """A fresh simulation on ``client``: table, robot at home, and each item of ``layout`` at its pose."""
+    c = client
+    p.resetSimulation(physicsClientId=c)
+    p.setPhysicsEngineParameter(
+        fixedTimeStep=1.0 / PHYSICS_HZ, deterministicOverlappingPairs=1, numSolverIterations=50, physicsClientId=c
+    )
+    p.setGravity(0, 0, -9.81, physicsClientId=c)
+    p.loadURDF(str(assets.table_urdf), useFixedBase=True, physicsClientId=c)
+    base_quat = p.getQuaternionFromEuler([0, 0, np.arctan2(ROBOT_BASE_POSE[1, 0], ROBOT_BASE_POSE[0, 0])])
+    robot = p.loadURDF(str(assets.robot_urdf), ROBOT_BASE_POSE[:3, 3], base_quat, useFixedBase=True, physicsClientId=c)
+    items = {}
+    for item, x, y, yaw in layout:
+        quat = p.getQuaternionFromEuler([0, 0, yaw])
+        items[item] = p.loadURDF(str(assets.item_urdf(*item)), [x, y, 0.0], quat, physicsClientId=c)
+    tip_link = p.getNumJoints(robot, physicsClientId=c) - 1
+    for j, q in enumerate(HOME_JOINTS_RAD):
+        p.resetJointState(robot, j, q, physicsClientId=c)
+    set_joint_targets(c, robot, HOME_JOINTS_RAD)
+    lut = np.zeros(max(items.values()) + 2, dtype=np.uint8)
+    lut[robot + 1] = catalog.ROBOT_ID
+    for item, body in items.items():
+        lut[body + 1] = catalog.semantic_id(item)
+    return SceneBodies(robot=robot, tip_link=tip_link, items=items, seg_lut=lut)
+
+
+def set_joint_targets(client: int, robot: int, joints: np.ndarray) -> None:
+    """Position-control targets for the arm's six joints, at :data:`JOINT_FORCES_NM`."""
+    p.setJointMotorControlArray(
+        robot, list(range(6)), p.POSITION_CONTROL, targetPositions=list(joints),
+        forces=list(JOINT_FORCES_NM), physicsClientId=client,
+    )
+
+
+def joint_positions(client: int, robot: int) -> np.ndarray:
+    """The arm's six joint angles (radians)."""
+    return np.array([s[0] for s in p.getJointStates(robot, range(6), physicsClientId=client)])
+
+
+def move_joints(client: int, robot: int, target: np.ndarray, step_budget: int,
+                grip: Callable[[], bool] | None = None) -> int:
+    """Straight line in joint space at :data:`JOINT_SPEED_RAD_S`; returns the physics steps used.
+
+    It ends when every joint is within :data:`JOINT_TOLERANCE_RAD` of ``target``, after ``step_budget``
+    steps (never a time), or when ``grip()``, asked after each step, grips something: the arm
+    then holds still where it is.
+    """
+    start = joint_positions(client, robot)
+    ramp_steps = max(1, int(np.ceil(np.max(np.abs(target - start)) / JOINT_SPEED_RAD_S * PHYSICS_HZ)))
+    for step in range(1, step_budget + 1):
+        set_joint_targets(client, robot, start + (target - start) * min(1.0, step / ramp_steps))
+        p.stepSimulation(physicsClientId=client)
+        if grip is not None and grip():
+            set_joint_targets(client, robot, joint_positions(client, robot))
+            return step
+        if step >= ramp_steps and np.max(np.abs(joint_positions(client, robot) - target)) < JOINT_TOLERANCE_RAD:
+            return step
+    return step_budget
+
+
+def attach_touched(client: int, robot: int, tip_link: int, bodies: set[int]) -> tuple[int, int] | None:
+    """Suction: attach the body the tip touches deepest with a fixed constraint; (body, constraint), or None.
+
+    Ties of depth go to the lower body id. The constraint's force is :data:`SUCTION_MAX_FORCE_N`.
+    """
+    contacts = [(pt[8], pt[2]) for pt in p.getContactPoints(bodyA=robot, linkIndexA=tip_link, physicsClientId=client)
+                if pt[2] in bodies]
+    if not contacts:
+        return None
+    _, body = min(contacts)  # smallest signed distance = deepest contact; ties by body id
+    tip_pos, tip_quat = p.getLinkState(robot, tip_link, physicsClientId=client)[4:6]
+    body_pos, body_quat = p.getBasePositionAndOrientation(body, physicsClientId=client)
+    inv_pos, inv_quat = p.invertTransform(tip_pos, tip_quat)
+    rel_pos, rel_quat = p.multiplyTransforms(inv_pos, inv_quat, body_pos, body_quat)
+    constraint = p.createConstraint(robot, tip_link, body, -1, p.JOINT_FIXED, (0, 0, 0), rel_pos, (0, 0, 0),
+                                    rel_quat, physicsClientId=client)
+    p.changeConstraint(constraint, maxForce=SUCTION_MAX_FORCE_N, physicsClientId=client)
+    return body, constraint
+
+
+def item_left_table(client: int, items: dict[Item, int]) -> str | None:
+    """Which item left the table (fell below :data:`FELL_OFF_Z_M`, or off an edge below its top), if any."""
+    for item, body in items.items():
+        (x, y, z), _ = p.getBasePositionAndOrientation(body, physicsClientId=client)
+        off_edge = not (TABLE_X_RANGE_M[0] <= x <= TABLE_X_RANGE_M[1] and TABLE_Y_RANGE_M[0] <= y <= TABLE_Y_RANGE_M[1])
+        if z < FELL_OFF_Z_M or (off_edge and z < 0.0):
+            return f"the {item[0]} {item[1]} left the table"
+    return None
+
+
 class PutInEnv(gym.Env):
     """The "put the {color} {object} into the {color} {container}" task.
 
@@ -269,14 +458,8 @@ class PutInEnv(gym.Env):
         split: str = "all",
     ) -> None:
         n_distractors = tasks.check_task_settings(n_distractors, distractor_sampler, wording, split, MAX_DISTRACTORS)
+        _check_env_settings(image_size, action_budget, move_step_budget, render_mode)
         height, width = image_size
-        if not (16 <= height <= 1024 and 16 <= width <= 1024):
-            raise ValueError(f"image_size is (height, width), each 16..1024 pixels, got {image_size!r}")
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        for name, value in (("action_budget", action_budget), ("move_step_budget", move_step_budget)):
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"{name} must be a positive integer (a count, never a time), got {value!r}")
         self.n_distractors = n_distractors  # a count, or a (low, high) range drawn per episode
         self.distractor_sampler, self.wording, self.split = distractor_sampler, wording, split
         self.image_size = (int(height), int(width))
@@ -288,28 +471,15 @@ class PutInEnv(gym.Env):
         self._check_fits(n_distractors[1] if isinstance(n_distractors, tuple) else n_distractors)
         self._layout_restarts = 0
 
-        image = spaces.Box(0, 255, (height, width, 3), np.uint8)
-        mask = spaces.Box(0, catalog.NUM_SEMANTIC_IDS - 1, (height, width), np.uint8)
-        self.observation_space = spaces.Dict(
-            {
-                "rgb_top": image,
-                "rgb_front": image,
-                "seg_top": mask,
-                "seg_front": mask,
-                "ee_state": spaces.Box(0.0, 1.0, (2,), np.float32),
-            }
-        )
-        self.action_space = spaces.Dict(
-            {
-                "pos": spaces.Box(WORKSPACE_M[:, 0].astype(np.float32), WORKSPACE_M[:, 1].astype(np.float32), (3,), np.float32),
-                "rot": spaces.Box(-1.0, 1.0, (4,), np.float32),
-                "release": spaces.Discrete(2),
-            }
-        )
+        self.observation_space, self.action_space = env_spaces(self.image_size)
         self._client = p.connect(p.DIRECT)
         self._views = {name: camera_matrices(cam, self.image_size) for name, cam in CAMERAS.items()}
         self._robot = -1
+        self._tip_link = -1
         self._items: dict[Item, int] = {}
+        self._seg_lut = np.zeros(1, dtype=np.uint8)
+        self._held: int | None = None  # the body on the suction cup
+        self._constraint: int | None = None  # the constraint that holds it there
         self._instruction: Instruction | None = None
         self._sentence = ""
         self._action_count = 0
@@ -336,8 +506,7 @@ class PutInEnv(gym.Env):
         self._sentence = (str(options["instruction"]) if "instruction" in options
                           else tasks.say(instruction, tasks.choose_wording(self.wording, self.np_random)))
         self._action_count = 0
-        self._held: int | None = None
-        self._constraint: int | None = None
+        self._held, self._constraint = None, None
         self._settle()
         obs = self._observe()
         return obs, self._info(success=False, failure=None, reached=True, pos_error_m=0.0, steps=0)
@@ -353,7 +522,7 @@ class PutInEnv(gym.Env):
         """
         if self._instruction is None:
             raise RuntimeError("call reset() before step()")
-        pos, quat, release = self._validate(action)
+        pos, quat, release = validate_action(action)
         self._action_count += 1
         ik = inverse_kinematics(pos, quat, start=self._joint_positions())
         steps = self._move(ik.joints, suction_on=not release)
@@ -473,7 +642,7 @@ class PutInEnv(gym.Env):
             count = tasks.distractor_count(self.n_distractors, rng)
             return instruction, tasks.choose_distractors(instruction, count, self.distractor_sampler, self.split, rng)
         taken = [instruction.pick, instruction.place]
-        distractors = [self._parse_item(name) for name in options["distractors"]]
+        distractors = [parse_item(name) for name in options["distractors"]]
         if len(distractors) > MAX_DISTRACTORS:
             raise ValueError(f"at most {MAX_DISTRACTORS} distractors fit on the table, got {len(distractors)}")
         self._check_fits(len(distractors))
@@ -482,15 +651,6 @@ class PutInEnv(gym.Env):
                 raise ValueError(f"{' '.join(item)!r} is named twice: each item appears at most once in a scene")
             taken.append(item)
         return instruction, distractors
-
-    @staticmethod
-    def _parse_item(name: str) -> Item:
-        for item in catalog.ITEMS:
-            if name.strip().lower() == f"{item[0]} {item[1]}".lower():
-                return item
-        raise ValueError(
-            f"unknown item {name!r}; an item is '<color> <shape>' from labkit.catalog.ITEMS, e.g. 'yellow bowl'"
-        )
 
     def _check_fits(self, n_distractors: int) -> None:
         """Refuse, before any scene is built, a distractor count whose scene might not fit on the table.
@@ -506,107 +666,36 @@ class PutInEnv(gym.Env):
             )
 
     def _sample_layout(self, items: list[Item]) -> list[Placement]:
-        """Non-overlapping (x, y, yaw) for each item, drawn from the episode's generator; always succeeds.
-
-        The first attempt is the original rejection sampler, so every seed that ever built a scene builds
-        the same one. When an item finds no free spot the whole layout restarts, continuing the same
-        generator (the scene still follows from the seed alone), at most :data:`LAYOUT_RESTART_BUDGET`
-        times; then the items take distinct slots of a grid that holds them for sure.
-        """
         radii_m = [self.assets.shapes[shape].radius_m for _, shape in items]
-        rng = self.np_random
-        for restart in range(LAYOUT_RESTART_BUDGET + 1):
-            layout = rejection_layout(items, radii_m, rng)
-            if layout is not None:
-                self._layout_restarts = restart
-                return layout
-        self._layout_restarts = LAYOUT_RESTART_BUDGET + 1
-        return grid_layout(items, self._grid_pitch_m, rng)
+        layout, self._layout_restarts = sample_layout(items, radii_m, self._grid_pitch_m, self.np_random)
+        return layout
 
     def _build_scene(self, layout: list[Placement]) -> None:
-        c = self._client
-        p.resetSimulation(physicsClientId=c)
-        p.setPhysicsEngineParameter(
-            fixedTimeStep=1.0 / PHYSICS_HZ, deterministicOverlappingPairs=1, numSolverIterations=50, physicsClientId=c
-        )
-        p.setGravity(0, 0, -9.81, physicsClientId=c)
-        p.loadURDF(str(self.assets.table_urdf), useFixedBase=True, physicsClientId=c)
-        base_quat = p.getQuaternionFromEuler([0, 0, np.arctan2(ROBOT_BASE_POSE[1, 0], ROBOT_BASE_POSE[0, 0])])
-        self._robot = p.loadURDF(str(self.assets.robot_urdf), ROBOT_BASE_POSE[:3, 3], base_quat,
-                                 useFixedBase=True, physicsClientId=c)
-        self._items = {}
-        for item, x, y, yaw in layout:
-            quat = p.getQuaternionFromEuler([0, 0, yaw])
-            self._items[item] = p.loadURDF(str(self.assets.item_urdf(*item)), [x, y, 0.0], quat, physicsClientId=c)
-        self._tip_link = p.getNumJoints(self._robot, physicsClientId=c) - 1
-        for j, q in enumerate(HOME_JOINTS_RAD):
-            p.resetJointState(self._robot, j, q, physicsClientId=c)
-        self._set_joint_targets(HOME_JOINTS_RAD)
-        # segmentation: pybullet body id -> semantic id (background 0 stays for the table and the void)
-        lut = np.zeros(max(self._items.values()) + 2, dtype=np.uint8)
-        lut[self._robot + 1] = catalog.ROBOT_ID
-        for item, body in self._items.items():
-            lut[body + 1] = catalog.semantic_id(item)
-        self._seg_lut = lut
-
-    def _set_joint_targets(self, joints: np.ndarray) -> None:
-        p.setJointMotorControlArray(
-            self._robot, list(range(6)), p.POSITION_CONTROL, targetPositions=list(joints),
-            forces=list(JOINT_FORCES_NM), physicsClientId=self._client,
-        )
+        scene = build_scene(self._client, self.assets, layout)
+        self._robot, self._tip_link, self._items, self._seg_lut = scene.robot, scene.tip_link, scene.items, scene.seg_lut
 
     def _joint_positions(self) -> np.ndarray:
-        return np.array([s[0] for s in p.getJointStates(self._robot, range(6), physicsClientId=self._client)])
+        return joint_positions(self._client, self._robot)
 
     def _settle(self) -> None:
         for _ in range(SETTLE_STEPS):
             p.stepSimulation(physicsClientId=self._client)
 
     def _move(self, target: np.ndarray, suction_on: bool) -> int:
-        """Straight line in joint space at :data:`JOINT_SPEED_RAD_S`; returns physics steps used."""
-        start = self._joint_positions()
-        ramp_steps = max(1, int(np.ceil(np.max(np.abs(target - start)) / JOINT_SPEED_RAD_S * PHYSICS_HZ)))
-        for step in range(1, self.move_step_budget + 1):
-            self._set_joint_targets(start + (target - start) * min(1.0, step / ramp_steps))
-            p.stepSimulation(physicsClientId=self._client)
-            if suction_on and self._held is None and self._grip():
-                self._set_joint_targets(self._joint_positions())
-                return step
-            if step >= ramp_steps and np.max(np.abs(self._joint_positions() - target)) < JOINT_TOLERANCE_RAD:
-                return step
-        return self.move_step_budget
+        """Straight line in joint space; an empty cup that is on grips what the tip touches on the way."""
+        grip = self._grip if suction_on and self._held is None else None
+        return move_joints(self._client, self._robot, target, self.move_step_budget, grip)
 
     def _grip(self) -> bool:
-        """Attach the item the tip touches deepest (a fixed constraint), if any."""
-        bodies = set(self._items.values())
-        contacts = [
-            (pt[8], pt[2]) for pt in p.getContactPoints(bodyA=self._robot, linkIndexA=self._tip_link,
-                                                         physicsClientId=self._client)
-            if pt[2] in bodies
-        ]
-        if not contacts:
+        """Attach the item the tip touches deepest, if any (see :func:`attach_touched`)."""
+        attached = attach_touched(self._client, self._robot, self._tip_link, set(self._items.values()))
+        if attached is None:
             return False
-        _, body = min(contacts)  # smallest signed distance = deepest contact; ties by body id
-        c = self._client
-        tip_pos, tip_quat = p.getLinkState(self._robot, self._tip_link, physicsClientId=c)[4:6]
-        body_pos, body_quat = p.getBasePositionAndOrientation(body, physicsClientId=c)
-        inv_pos, inv_quat = p.invertTransform(tip_pos, tip_quat)
-        rel_pos, rel_quat = p.multiplyTransforms(inv_pos, inv_quat, body_pos, body_quat)
-        self._constraint = p.createConstraint(
-            self._robot, self._tip_link, body, -1, p.JOINT_FIXED, (0, 0, 0), rel_pos, (0, 0, 0), rel_quat,
-            physicsClientId=c,
-        )
-        p.changeConstraint(self._constraint, maxForce=SUCTION_MAX_FORCE_N, physicsClientId=c)
-        self._held = body
+        self._held, self._constraint = attached
         return True
 
     def _left_table(self) -> str | None:
-        for item, body in self._items.items():
-            (x, y, z), _ = p.getBasePositionAndOrientation(body, physicsClientId=self._client)
-            off_edge = not (TABLE_X_RANGE_M[0] <= x <= TABLE_X_RANGE_M[1] and TABLE_Y_RANGE_M[0] <= y <= TABLE_Y_RANGE_M[1])
-            if z < FELL_OFF_Z_M or (off_edge and z < 0.0):
-                return f"the {item[0]} {item[1]} left the table"
-        return None
+        return item_left_table(self._client, self._items)
 
     # ----------------------------------------------------------------- observation
 
@@ -641,35 +730,3 @@ class PutInEnv(gym.Env):
             "physics_steps": int(steps),
             "actions": int(self._action_count),
         }
-
-    # ----------------------------------------------------------------- validation
-
-    def _validate(self, action: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, bool]:
-        if not isinstance(action, dict) or set(action) != {"pos", "rot", "release"}:
-            got = sorted(action) if isinstance(action, dict) else type(action).__name__
-            raise ActionError(f"an action is a dict with keys 'pos', 'rot', 'release'; got {got}")
-        pos = self._vector(action["pos"], 3, "pos")
-        low, high = WORKSPACE_M[:, 0], WORKSPACE_M[:, 1]
-        if np.any(pos < low - 1e-6) or np.any(pos > high + 1e-6):
-            ranges = ", ".join(f"{a} in [{lo:g}, {hi:g}]" for a, lo, hi in zip("xyz", low, high))
-            raise ActionError(f"pos {np.round(pos, 4).tolist()} is outside the workspace ({ranges} metres)")
-        quat = self._vector(action["rot"], 4, "rot")
-        norm = float(np.linalg.norm(quat))
-        if norm < 1e-6:
-            raise ActionError("rot is a zero quaternion; give (x, y, z, w) with a non-zero norm, e.g. (1, 0, 0, 0)")
-        release = np.asarray(action["release"])
-        if release.size != 1 or release.reshape(()).item() not in (0, 1):
-            raise ActionError(f"release must be 0 (keep the cup on) or 1 (drop what it holds), got {action['release']!r}")
-        return np.clip(pos, low, high), quat / norm, bool(release.reshape(()).item())
-
-    @staticmethod
-    def _vector(value: Any, size: int, name: str) -> np.ndarray:
-        try:
-            vec = np.asarray(value, dtype=np.float64).reshape(-1)
-        except (TypeError, ValueError):
-            raise ActionError(f"{name} must be {size} numbers, got {value!r}") from None
-        if vec.size != size:
-            raise ActionError(f"{name} must be {size} numbers, got {vec.size}")
-        if not np.all(np.isfinite(vec)):
-            raise ActionError(f"{name} must be finite, got {vec.tolist()}")
-        return vec

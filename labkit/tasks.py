@@ -57,6 +57,19 @@ def say(instruction: Instruction, wording: str = TEMPLATE_WORDING) -> str:
     return wording.format(pick=" ".join(instruction.pick), place=" ".join(instruction.place))
 
 
+def wording_of(sentence: str, instruction: Instruction) -> str:
+    """The wording ``sentence`` says ``instruction`` in: the object's name → ``{pick}``, then the container's → ``{place}``.
+
+    The inverse of :func:`say`: ``wording_of(say(i, w), i) == w``. It tells which wordings a
+    dataset used (notebook 08 checks that no held-out one is among them).
+    """
+    pick, place = " ".join(instruction.pick), " ".join(instruction.place)
+    head, found, tail = sentence.partition(pick)
+    if not found or place not in tail:
+        raise ValueError(f"{sentence!r} does not name the {pick} and then the {place}")
+    return head + "{pick}" + tail.replace(place, "{place}", 1)
+
+
 # --------------------------------------------------------------------------- splits
 
 OBJECTS: tuple[Item, ...] = tuple(i for i in catalog.ITEMS if not catalog.is_container(i))

@@ -159,7 +159,57 @@ def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_e
     Validation rollouts ask what the data's episodes asked (:func:`data_task`); ``n_distractors``
     overrides their distractor count.
     """
-    recipe = get_recipe(recipe)
+    run = _start(config, data, get_recipe(recipe), epochs, eval_every, eval_episodes, seed, device, n_distractors)
+    policy, group, out_dir = run.policy, run.group, Path(out) if out is not None else None
+    start_epoch, history, best = 0, [], None
+    if out_dir is not None and (out_dir / "last.pt").exists():
+        start_epoch, history, best = _resume(out_dir / "last.pt", run.settings, policy, run.optimizer, run.schedule)
+    language = policy.language.encode(run.ds.instructions).to(run.dev)  # frozen: every instruction encoded once
+    model = policy if group.size == 1 else torch.nn.parallel.DistributedDataParallel(policy)
+    bar = progress(total=run.epochs, desc=f"train {policy.config.name}", initial=start_epoch, unit="epoch",
+                   shown=group.main)
+    for epoch in range(start_epoch + 1, run.epochs + 1):
+        record = _train_epoch(model, run.optimizer, run.schedule, run.ds, language, run.recipe, epoch, seed, run.dev,
+                              run.use_bf16, group)
+        if run.eval_every and (epoch % run.eval_every == 0 or epoch == run.epochs) and group.main:
+            record.update(_validate(policy, eval_episodes, run.task, {int(s) for s in run.ds.seeds}, run.dev))
+            if best is None or record["success_rate"] >= best:  # a tie goes to the later, more trained one
+                best = record["success_rate"]
+                if out_dir is not None:
+                    policy.save(out_dir / "best.pt", extra={"epoch": epoch, "success_rate": best, "settings": run.settings})
+        history.append(record)
+        if out_dir is not None and group.main:
+            _save_run(out_dir, policy, run.optimizer, run.schedule, run.settings, history, best, epoch == run.epochs)
+        group.barrier()  # the others wait while rank 0 validates and saves
+        bar.update(1)
+        bar.set_postfix(loss=f"{record['loss']:.4f}", **({"success": record["success_rate"]} if "success_rate" in record else {}))
+    bar.close()
+    distributed.leave(group)
+    policy.cpu().eval()
+    return TrainResult(policy=policy, history=history, best_success=best, out=out_dir)
+
+
+@dataclass
+class _Run:
+    """What a training run is set up with: the network, its optimizer and schedule, the data, the settings."""
+
+    recipe: Recipe
+    epochs: int
+    eval_every: int
+    ds: Any
+    dev: torch.device
+    group: Group
+    policy: Policy
+    optimizer: torch.optim.Optimizer
+    schedule: Any
+    task: dict[str, Any]  # what the validation rollouts ask
+    settings: dict[str, Any]  # everything that decides the run (a resumed run must match it)
+    use_bf16: bool
+
+
+def _start(config, data, recipe: Recipe, epochs: int | None, eval_every: int | None, eval_episodes: int, seed: int,
+           device: str | None, n_distractors) -> _Run:
+    """Set a run up: the data with the config's frames, a seeded fresh policy, Adam and its cosine schedule."""
     epochs = recipe.epochs if epochs is None else int(epochs)
     eval_every = recipe.eval_every if eval_every is None else int(eval_every)
     ds = _dataset(data, (config if isinstance(config, PolicyConfig) else get_config(config)).frames)
@@ -177,32 +227,8 @@ def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_e
                 "n_distractors": task["n_distractors"], "data": _fingerprint(ds)}
     if any(task[key] != default for key, default in TASK_DEFAULTS.items()):
         settings["validation_task"] = task
-    out_dir = Path(out) if out is not None else None
-    start_epoch, history, best = 0, [], None
-    if out_dir is not None and (out_dir / "last.pt").exists():
-        start_epoch, history, best = _resume(out_dir / "last.pt", settings, policy, optimizer, schedule)
-    language = policy.language.encode(ds.instructions).to(dev)  # frozen: every instruction encoded once
-    use_bf16 = uses_bf16(recipe, dev)
-    model = policy if group.size == 1 else torch.nn.parallel.DistributedDataParallel(policy)
-    bar = progress(total=epochs, desc=f"train {config.name}", initial=start_epoch, unit="epoch", shown=group.main)
-    for epoch in range(start_epoch + 1, epochs + 1):
-        record = _train_epoch(model, optimizer, schedule, ds, language, recipe, epoch, seed, dev, use_bf16, group)
-        if eval_every and (epoch % eval_every == 0 or epoch == epochs) and group.main:
-            record.update(_validate(policy, eval_episodes, task, {int(s) for s in ds.seeds}, dev))
-            if best is None or record["success_rate"] >= best:  # a tie goes to the later, more trained one
-                best = record["success_rate"]
-                if out_dir is not None:
-                    policy.save(out_dir / "best.pt", extra={"epoch": epoch, "success_rate": best, "settings": settings})
-        history.append(record)
-        if out_dir is not None and group.main:
-            _save_run(out_dir, policy, optimizer, schedule, settings, history, best, finished=epoch == epochs)
-        group.barrier()  # the others wait while rank 0 validates and saves
-        bar.update(1)
-        bar.set_postfix(loss=f"{record['loss']:.4f}", **({"success": record["success_rate"]} if "success_rate" in record else {}))
-    bar.close()
-    distributed.leave(group)
-    policy.cpu().eval()
-    return TrainResult(policy=policy, history=history, best_success=best, out=out_dir)
+    return _Run(recipe, epochs, eval_every, ds, dev, group, policy, optimizer, schedule, task, settings,
+                uses_bf16(recipe, dev))
 
 
 def _adam_options(device: torch.device) -> dict[str, Any]:

@@ -473,3 +473,49 @@ def explained_rollout(rollout, explanations: Sequence[Mapping], env_views: Seque
                 ax.set_title(f"action {t + 1}: ({x:.2f}, {y:.2f}, {z:.2f}) m, release {int(action['release'])}\n"
                              f"target: {' '.join(target)}", fontsize=7)
     return _finish(fig)
+
+
+def scene_gallery(observations: Sequence[Mapping[str, np.ndarray]], titles: Sequence[str],
+                  view: str = "top") -> Figure:
+    """One view of several scenes side by side, each under its title (e.g. the instruction it asks)."""
+    if len(observations) != len(titles) or not observations:
+        raise ValueError(f"need one title per observation and at least one, got {len(observations)} and {len(titles)}")
+    fig, axes = plt.subplots(1, len(observations), figsize=(3.4 * len(observations), 2.4), squeeze=False,
+                             constrained_layout=True)
+    for ax, obs, title in zip(axes[0], observations, titles):
+        ax.imshow(obs[f"rgb_{view}"])
+        ax.set_title(title, fontsize=8, wrap=True)
+        ax.set_axis_off()
+    return _finish(fig)
+
+
+def generalization_chart(table: Mapping) -> Figure:
+    """Success of every generalization row with its 95 % interval, the baseline's beside it, the target as a tick.
+
+    ``table`` is what :func:`labkit.generalization.load_results` returns.
+    """
+    from labkit.generalization import table_rows
+
+    rows = table_rows(table)
+    fig, ax = plt.subplots(figsize=(7.5, 0.45 * len(rows) + 1.0), constrained_layout=True)
+    for y, row in enumerate(rows):
+        for result, offset, style in ((row, -0.15, dict(color="C0", marker="o")),
+                                      (row["baseline"], 0.15, dict(color="C7", marker="s", fillstyle="none"))):
+            if result is None:
+                continue
+            rate = 100 * result["successes"] / result["episodes"]
+            low, high = (100 * v for v in result["interval"])
+            ax.errorbar(rate, y + offset, xerr=[[rate - low], [high - rate]], linestyle="none", capsize=3, **style)
+        if row["target"] is not None:
+            ax.plot([100 * row["target"]] * 2, [y - 0.35, y + 0.35], color="C3", linewidth=1.5)
+    ax.set_yticks(range(len(rows)), [row["label"] for row in rows], fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlabel("success on 100 held-out episodes (%), 95 % Wilson interval")
+    ax.set_xlim(min(60, min(100 * r["interval"][0] for r in rows) - 5), 101)
+    ax.grid(axis="x", alpha=0.3)
+    base = table.get("baseline", {}).get("checkpoint", "baseline")
+    ax.legend(handles=[plt.Line2D([], [], color="C0", marker="o", linestyle="none", label="robust ours"),
+                       plt.Line2D([], [], color="C7", marker="s", fillstyle="none", linestyle="none", label=base),
+                       plt.Line2D([], [], color="C3", label="asked for")],
+              frameon=False, fontsize=8, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=3)
+    return _finish(fig)

@@ -77,14 +77,21 @@ def test_a_wording_changes_the_words_not_the_scene():
     held = PutInEnv(image_size=(32, 64), wording="held-out")
     said = {held.reset(seed=s)[1]["instruction"] for s in range(30)}
     held.close()
-    templates = {w.format(pick="", place="") for w in tasks.HELD_OUT_WORDINGS}
+    templates = set(tasks.HELD_OUT_WORDINGS)
     assert len({_wording_of(t) for t in said}) > 4 and all(_wording_of(t) in templates for t in said)
 
 
 def _wording_of(sentence: str) -> str:
-    """The wording a sentence was said in, its two items blanked out."""
-    i = parse_instruction(sentence)
-    return sentence.replace(" ".join(i.pick), "", 1).replace(" ".join(i.place), "", 1)
+    """The wording a sentence was said in."""
+    return tasks.wording_of(sentence, parse_instruction(sentence))
+
+
+def test_wording_of_inverts_say():
+    instruction = catalog.Instruction(("red", "L-shaped block"), ("white", "pan"))
+    for wording in (*tasks.SEEN_WORDINGS, *tasks.HELD_OUT_WORDINGS):
+        assert tasks.wording_of(tasks.say(instruction, wording), instruction) == wording
+    with pytest.raises(ValueError, match="does not name the red L-shaped block and then the white pan"):
+        tasks.wording_of("put the white pan into the red L-shaped block", instruction)
 
 
 # ----------------------------------------------------------------------------- distractors
@@ -191,7 +198,7 @@ def test_collect_records_the_task_settings_and_resumes_only_with_them(tmp_path):
     assert settings["n_distractors"] == [0, 4] and settings["wording"] == "held-out"
     ds = DemoDataset(tmp_path / "d")
     for sentence in ds.instructions:  # the words as said are what the policy will read
-        assert _wording_of(sentence) in {w.format(pick="", place="") for w in tasks.HELD_OUT_WORDINGS}
+        assert _wording_of(sentence) in set(tasks.HELD_OUT_WORDINGS)
         i = parse_instruction(sentence)
         assert tasks.held_out_pair(i.pick, i.place)
     collect(tmp_path / "d", 2, seed=4, **kwargs)  # same settings: resumes, nothing new
@@ -216,6 +223,6 @@ def test_evaluate_records_what_its_episodes_asked():
                    keep_rollouts=True)
     assert {k: out[k] for k in ("n_distractors", "distractor_sampler", "wording", "split")} == {
         "n_distractors": 3, "distractor_sampler": "lookalike", "wording": "seen", "split": "all"}
-    assert _wording_of(out["rollouts"][0].instruction) in {w.format(pick="", place="") for w in tasks.SEEN_WORDINGS}
+    assert _wording_of(out["rollouts"][0].instruction) in set(tasks.SEEN_WORDINGS)
     with pytest.raises(ValueError, match="episodes must be a positive integer"):
         evaluate(Still(), episodes=0)
