@@ -53,9 +53,10 @@ def _task_options(parser: argparse.ArgumentParser, ranges: bool) -> None:
                                                "or container")
     parser.add_argument("--distractor-sampler", choices=DISTRACTOR_SAMPLERS, dest="distractor_sampler",
                         help="random (default), lookalike (= --lookalikes), or mixed: either, even odds per episode")
-    parser.add_argument("--wording", choices=list(WORDINGS), default="template",
+    parser.add_argument("--wording", default="template", metavar="|".join(WORDINGS) + "|SENTENCE",
                         help="template (default): the paper's sentence; seen: the wordings training may use; "
-                             "held-out: wordings no training uses")
+                             "held-out: wordings no training uses; or one of your own with {pick} and {place}, "
+                             "e.g. 'move the {pick} to the {place}'")
     parser.add_argument("--split", choices=list(SPLITS), default="all",
                         help="which object x container pairs the episodes ask for (default: all)")
 

@@ -87,13 +87,14 @@ def run_table2(demos: str | Path | None = None, results: str | Path = "data/resu
                eval_every: int | None = None, eval_episodes: int = 40, test_episodes: int = 100,
                test_seed: int = TEST_SEED, n_demos: int = 1000, workers: int = 2, seed: int = 0,
                rows: tuple[str, ...] = TABLE2_ROWS, device: str | None = None,
-               checkpoint: str | Path | None = "data/checkpoints/ours.pt") -> dict[str, Any]:
+               checkpoint: str | Path | None = None) -> dict[str, Any]:
     """Collect, train, validate and test every row of Table 2 with one recipe; returns the results table.
 
     ``demos``: the demonstration folder (default: :func:`demos_path` of ``data/`` at the recipe's
     observation size). Rows already in the results file with the same settings are kept, not
     retrained. With ``checkpoint`` set, the tested ``ours`` policy of the default recipe is also
-    written there in fp16 (the shipped one).
+    written there in fp16 (labkit 0.4 shipped it; the shipped policy is now the robust one that
+    ``experiment generalization`` writes).
     """
     from labkit.demos import DemoDataset, collect_demos
     from labkit.policy import CONFIGS

@@ -39,6 +39,10 @@ TRAININGS: dict[str, dict[str, Any]] = {
 #: Demonstrations per training run (CLIPort's anchor: 1000 for its put-blocks-in-bowls scenes).
 GENERALIZATION_DEMOS = 1000
 RESULTS_FORMAT = 1
+#: Scenes notebook 08 draws to count the training task's wordings (a reset each, no rollout: seconds).
+NOTEBOOK_SCENES = 200
+#: Episodes per wording in notebook 08's homework (about a second each at 64x128).
+HOMEWORK_EPISODES = 10
 
 
 @dataclass(frozen=True)
@@ -238,3 +242,11 @@ def load_failures(table: dict[str, Any], results: str | Path, row: str) -> list:
     from labkit.evaluation import Rollout
 
     return [Rollout.load(Path(results) / "failures" / name) for name in table["rows"][row].get("failures", [])]
+
+
+def load_explanations(table: dict[str, Any], results: str | Path, row: str) -> list[list[dict[str, Any]]]:
+    """The keypoint explanations stored with a row's kept failures, in :func:`load_failures` order."""
+    from labkit.experiment import explanation_path, load_explanation
+
+    return [load_explanation(explanation_path(Path(results) / "failures" / name))
+            for name in table["rows"][row].get("failures", [])]

@@ -9,7 +9,8 @@ with one random distractor (notebook 08, :mod:`labkit.generalization`):
   color or shape, or the container's — the red star beside a blue star and a red block), or
   either with even odds per episode (``"mixed"``);
 * **wording**: the template alone, or a sentence drawn from :data:`SEEN_WORDINGS` (what
-  training may use) or :data:`HELD_OUT_WORDINGS` (never used in training);
+  training may use) or :data:`HELD_OUT_WORDINGS` (never used in training), or one wording of
+  your own ("shift the {pick} over to the {place}" is refused: the parser reads only its verbs);
 * **split**: which object × container pairs may be asked for (:data:`SPLITS`), to test
   combinations a policy never saw.
 
@@ -162,9 +163,23 @@ def choose_instruction(split: str, rng: np.random.Generator) -> Instruction:
 
 
 def choose_wording(wording: str, rng: np.random.Generator) -> str:
-    """One wording of the set ``wording`` (the template set draws nothing)."""
-    choices = WORDINGS[wording]
+    """One wording of the set ``wording``, or ``wording`` itself when it is one sentence (which draws nothing)."""
+    choices = WORDINGS.get(wording, (wording,))
     return choices[0] if len(choices) == 1 else choices[rng.integers(len(choices))]
+
+
+def check_wording(wording: object) -> None:
+    """A wording set's name, or one wording of your own: a sentence with ``{pick}`` and ``{place}`` the parser reads."""
+    if wording in WORDINGS:
+        return
+    valid = (f"wording must be one of {', '.join(WORDINGS)}, or a sentence with {{pick}} and {{place}} that "
+             f"labkit.parse_instruction reads, e.g. 'move the {{pick}} to the {{place}}'; got {wording!r}")
+    if not isinstance(wording, str) or "{pick}" not in wording or "{place}" not in wording:
+        raise ValueError(valid)
+    try:
+        catalog.parse_instruction(say(Instruction(OBJECTS[0], CONTAINERS[0]), wording))
+    except (KeyError, IndexError, ValueError) as error:  # other braces, or a sentence the parser refuses
+        raise ValueError(f"{valid} ({error})") from None
 
 
 def check_task_settings(n_distractors: object, distractor_sampler: object, wording: object, split: object,
@@ -184,7 +199,8 @@ def check_task_settings(n_distractors: object, distractor_sampler: object, wordi
         raise ValueError(f"n_distractors must be an integer from 0 to {most}, or a range (low, high) within it "
                          f"(more do not fit on the table beside the object and container), got {n_distractors!r}")
     for name, value, valid in (("distractor_sampler", distractor_sampler, DISTRACTOR_SAMPLERS),
-                               ("wording", wording, tuple(WORDINGS)), ("split", split, tuple(SPLITS))):
+                               ("split", split, tuple(SPLITS))):
         if value not in valid:
             raise ValueError(f"{name} must be one of {', '.join(valid)}; got {value!r}")
+    check_wording(wording)
     return count

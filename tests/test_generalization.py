@@ -68,7 +68,8 @@ def test_evaluate_command_takes_the_task_options_and_records_them(tmp_path, caps
 
 @pytest.mark.parametrize("argv, says", [
     (["--distractors", "5"], "integer from 0 to 4"),
-    (["--wording", "paraphrase"], "invalid choice: 'paraphrase'"),
+    (["--wording", "paraphrase"], "wording must be one of template, seen, held-out, or a sentence"),
+    (["--wording", "shift the {pick} over to the {place}"], "does not follow the template"),
     (["--distractors", "0-4"], "invalid int value"),  # a range is for collecting; a test row has one count
     (["--split", "everything"], "invalid choice: 'everything'"),
 ])

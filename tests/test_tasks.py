@@ -86,6 +86,18 @@ def _wording_of(sentence: str) -> str:
     return tasks.wording_of(sentence, parse_instruction(sentence))
 
 
+def test_a_wording_of_ones_own_asks_every_episode_in_those_words():
+    e = PutInEnv(image_size=(32, 64), wording="pick up the {pick} and move it onto the {place}")
+    template = PutInEnv(image_size=(32, 64))
+    for seed in range(5):
+        _, info = e.reset(seed=seed)
+        _, plain = template.reset(seed=seed)
+        assert info["instruction"] == tasks.say(e.instruction, "pick up the {pick} and move it onto the {place}")
+        assert e.items == template.items  # one sentence draws nothing: the template's scenes
+    e.close()
+    template.close()
+
+
 def test_wording_of_inverts_say():
     instruction = catalog.Instruction(("red", "L-shaped block"), ("white", "pan"))
     for wording in (*tasks.SEEN_WORDINGS, *tasks.HELD_OUT_WORDINGS):
@@ -144,7 +156,9 @@ def test_a_distractor_range_and_the_mixed_sampler_vary_per_episode():
     ({"n_distractors": (0, 5)}, "integer from 0 to 4"),
     ({"n_distractors": "2"}, "integer from 0 to 4"),
     ({"distractor_sampler": "similar"}, "distractor_sampler must be one of random, lookalike, mixed"),
-    ({"wording": "paraphrase"}, "wording must be one of template, seen, held-out"),
+    ({"wording": "paraphrase"}, "wording must be one of template, seen, held-out, or a sentence with {pick}"),
+    ({"wording": "move the {pick} to the {bowl}"}, "wording must be one of"),
+    ({"wording": "shove the {pick} to the {place}"}, "Did you mean 'move'?"),
     ({"split": "test"}, "split must be one of all, pairs-train"),
 ])
 def test_bad_task_settings_say_what_is_valid(kwargs, says):
