@@ -16,7 +16,7 @@ import os
 
 import pytest
 
-from labkit.coursekit import apply_notebook_env
+from labkit.course.coursekit import apply_notebook_env
 
 apply_notebook_env(os.environ)
 

@@ -30,7 +30,7 @@ def _size_mib(folder: Path) -> float:
 
 
 def main(only: list[str]) -> None:
-    from labkit import cache, coursekit
+    from labkit.course import cache, coursekit
 
     notebooks = sorted(p for p in (REPO / "solutions").glob("*.ipynb") if not only or p.name[:2] in only)
     with tempfile.TemporaryDirectory() as tmp:

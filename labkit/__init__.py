@@ -40,5 +40,5 @@ def __getattr__(name: str):
     if name == "checks":  # the notebooks' exercise checks: labkit.checks.check_release_rule(my_fn)
         import importlib
 
-        return importlib.import_module("labkit.checks")
+        return importlib.import_module("labkit.course.checks")
     raise AttributeError(f"module 'labkit' has no attribute {name!r}")

@@ -148,7 +148,7 @@ def _collect(argv: list[str]) -> int:
 
 
 def _notebooks(argv: list[str]) -> int:
-    from labkit import coursekit
+    from labkit.course import coursekit
 
     return coursekit.main(argv)
 

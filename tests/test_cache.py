@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from labkit import cache
+from labkit.course import cache
 from labkit.training import Recipe
 
 TINY = Recipe("tiny", epochs=2, image_size=(16, 32), eval_every=0, batch_size=4)

@@ -1,4 +1,4 @@
-"""Tests of labkit.checks: every check passes a right answer and fails wrong ones with useful feedback.
+"""Tests of labkit.course.checks: every check passes a right answer and fails wrong ones with useful feedback.
 
 A wrong answer's feedback must name the input it failed on and what was expected in kind; where the
 expected value would give the answer away, it must not appear in the message.
@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 import torch
 
-from labkit import checks, demos, embedding, episodes, oracle, policy, stacking
+from labkit import demos, embedding, episodes, oracle, policy, stacking
 from labkit import env as lkenv
-from labkit.checks import CheckFailed
+from labkit.course import checks
+from labkit.course.checks import CheckFailed
 from labkit.kinematics import quat_to_matrix
 
 

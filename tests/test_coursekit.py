@@ -1,4 +1,4 @@
-"""Tests of labkit.coursekit: student notebooks from solutions, sync check, execution, exercise()."""
+"""Tests of labkit.course.coursekit: student notebooks from solutions, sync check, execution, exercise()."""
 
 from __future__ import annotations
 
@@ -14,8 +14,8 @@ import nbformat
 import pytest
 from nbformat.v4 import new_code_cell, new_markdown_cell, new_notebook
 
-from labkit import coursekit
-from labkit.coursekit import (
+from labkit.course import coursekit
+from labkit.course.coursekit import (
     DEFAULT_HINT,
     exercise,
     strip_solutions,
@@ -550,7 +550,7 @@ def test_notebook_has_checked_exercises_and_homework(path: Path) -> None:
 
 
 def test_every_check_is_used() -> None:
-    from labkit import checks
+    from labkit.course import checks
 
     used = {name for path in COURSE for name in _structure(nbformat.read(path, as_version=4))[0]}
     assert {name for name in checks.__all__ if name.startswith("check_")} <= used
@@ -567,14 +567,14 @@ def test_stored_outputs_raise_only_where_expected(path: Path) -> None:
                     where = f"{folder.name}/{path.name} cell {index}"
                     assert output.ename in allowed, f"{where}: {output.ename}: {output.evalue}"
                     assert coursekit.RAISES_TAG in cell.metadata.get("tags", []), where
-                    leaked = [line for line in output.traceback if re.search(r"/\S*/labkit/\w+\.py", line)]
+                    leaked = [line for line in output.traceback if re.search(r"/\S*/labkit/[\w/]+\.py", line)]
                     assert leaked == [], f"{where}: a machine path in the stored traceback: {leaked[0][:120]}"
 
 
 def test_relative_paths_drops_the_checkout() -> None:
     root = Path("/home/student/course")
-    line = f"File {root}/labkit/checks/common.py:27, in call_answer"
-    assert coursekit.relative_paths(line, root) == "File labkit/checks/common.py:27, in call_answer"
+    line = f"File {root}/labkit/course/checks/common.py:27, in call_answer"
+    assert coursekit.relative_paths(line, root) == "File labkit/course/checks/common.py:27, in call_answer"
     assert coursekit.relative_paths("File /elsewhere/x.py:1", root) == "File /elsewhere/x.py:1"
 
 
@@ -589,7 +589,7 @@ def test_execute_notebook_stores_relative_tracebacks(tmp_path: Path) -> None:
     coursekit.execute_notebook(path, timeout_s=60)
     (output,) = nbformat.read(path, as_version=4).cells[0].outputs
     traceback = "\n".join(output.traceback)
-    assert "labkit/checks/" in traceback
+    assert "labkit/course/checks/" in traceback
     assert str(coursekit.PACKAGE_ROOT) not in traceback
 
 

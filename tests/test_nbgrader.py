@@ -19,7 +19,7 @@ from typing import Any
 import nbformat
 import pytest
 
-from labkit import coursekit
+from labkit.course import coursekit
 
 pytest.importorskip("nbgrader", reason="nbgrader is not installed (requirements.txt pins it)")
 
@@ -33,7 +33,7 @@ AUTOGRADED = "01_build_the_env"
 RELEASE_ONLY_KEYS = ("checksum", "cell_type")
 
 CONFIG = """\
-from labkit.coursekit import configure_nbgrader
+from labkit.course.coursekit import configure_nbgrader
 
 c = get_config()
 c.CourseDirectory.root = {root!r}

@@ -7,7 +7,7 @@ import shutil
 import pytest
 
 from labkit.__main__ import main
-from labkit.checks import HURRIED_MOVE_STEPS
+from labkit.course.checks import HURRIED_MOVE_STEPS
 from labkit.demos import DemoDataset, SettingsMismatchError, collect
 from labkit.shards import merge_shards
 

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from labkit.checks.common import CheckFailed, call_answer, passed
+from labkit.course.checks.common import CheckFailed, call_answer, passed
 
 __all__ = ["check_stack_frames", "check_early_fusion"]
 

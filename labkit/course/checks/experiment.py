@@ -6,7 +6,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from labkit.checks.common import CheckFailed, ATOL, call_answer, passed, close
+from labkit.course.checks.common import CheckFailed, ATOL, call_answer, passed, close
 
 __all__ = ["check_success_interval", "check_average_success"]
 

@@ -6,7 +6,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from labkit.checks.common import CheckFailed, call_answer, passed
+from labkit.course.checks.common import CheckFailed, call_answer, passed
 
 __all__ = ["HURRIED_MOVE_STEPS", "check_failure_filter", "check_algorithm_1"]
 

@@ -19,14 +19,14 @@ error, tolerances, wording) is in ``labkit/checks/common.py``. Every check is im
 ``labkit.checks.check_...`` is the name a notebook uses.
 """
 
-from labkit.checks.common import CheckFailed
-from labkit.checks.env import check_release_rule, check_to_container_frame, check_rests_inside
-from labkit.checks.oracle import check_waypoint, check_yaw_quat
-from labkit.checks.demos import HURRIED_MOVE_STEPS, check_algorithm_1, check_failure_filter
-from labkit.checks.embedding import check_aligned_input, check_normalize_pos, check_bc_loss
-from labkit.checks.stacking import check_stack_frames, check_early_fusion
-from labkit.checks.language import check_cosine_similarity, check_mean_pool
-from labkit.checks.experiment import check_success_interval, check_average_success
+from labkit.course.checks.common import CheckFailed
+from labkit.course.checks.env import check_release_rule, check_to_container_frame, check_rests_inside
+from labkit.course.checks.oracle import check_waypoint, check_yaw_quat
+from labkit.course.checks.demos import HURRIED_MOVE_STEPS, check_algorithm_1, check_failure_filter
+from labkit.course.checks.embedding import check_aligned_input, check_normalize_pos, check_bc_loss
+from labkit.course.checks.stacking import check_stack_frames, check_early_fusion
+from labkit.course.checks.language import check_cosine_similarity, check_mean_pool
+from labkit.course.checks.experiment import check_success_interval, check_average_success
 
 __all__ = [
     "CheckFailed",

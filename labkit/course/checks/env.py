@@ -7,7 +7,7 @@ from collections.abc import Callable
 import numpy as np
 
 from labkit.catalog import Item
-from labkit.checks.common import CheckFailed, STAR, PAN, call_answer, passed, fmt, close, item_text
+from labkit.course.checks.common import CheckFailed, STAR, PAN, call_answer, passed, fmt, close, item_text
 
 __all__ = ["check_release_rule", "check_to_container_frame", "check_rests_inside"]
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from labkit.checks.common import CheckFailed, TENSOR_ATOL, call_answer, passed, fmt
+from labkit.course.checks.common import CheckFailed, TENSOR_ATOL, call_answer, passed, fmt
 
 __all__ = ["check_aligned_input", "check_normalize_pos", "check_bc_loss"]
 

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from labkit.catalog import Instruction, Item
-from labkit.checks.common import CheckFailed, ATOL, STAR, PAN, call_answer, passed, fmt, close
+from labkit.course.checks.common import CheckFailed, ATOL, STAR, PAN, call_answer, passed, fmt, close
 
 __all__ = ["check_waypoint", "check_yaw_quat"]
 

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from labkit.checks.common import CheckFailed, TENSOR_ATOL, call_answer, passed
+from labkit.course.checks.common import CheckFailed, TENSOR_ATOL, call_answer, passed
 
 __all__ = ["check_cosine_similarity", "check_mean_pool"]
 

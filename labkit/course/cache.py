@@ -1,0 +1,121 @@
+"""Work the notebooks share, cached by content under the repository's ``data/cache/``.
+
+Why: notebooks 04–06 each need demonstrations and small trained policies, and every notebook runs
+twice under ``pytest --nbval`` (the instructor copy, then the student copy). A folder named by a
+hash of *everything that decides the result* (the settings as sorted JSON, plus the labkit
+version) can be reused by any later notebook that asks for the same thing, and a change of any
+setting lands in a new folder instead of silently reusing stale work.
+
+Both helpers are thin: :func:`labkit.collect_demos` and :func:`labkit.training.train` already
+resume from a folder, so a "hit" is a resume that finds nothing left to do.
+
+Paths are resolved against the repository's ``data/`` folder (notebooks run with their own folder
+as working directory) and shown relative to the working directory, so stored notebook outputs
+never hold a machine's absolute paths.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+#: Demonstrations the notebooks of stages 4–6 train on (about 20 s to collect with 2 workers).
+NOTEBOOK_DEMOS = 300
+#: Image size (H, W) the notebooks' demonstrations are rendered at; the network sees half of it.
+NOTEBOOK_OBSERVATION_SIZE = (64, 128)
+#: Workers the notebooks collect with (the kept data does not depend on it).
+NOTEBOOK_WORKERS = 2
+#: Fresh episodes a notebook judges a policy it trained on (about 10 s per policy).
+NOTEBOOK_EVAL_EPISODES = 20
+#: The least gap in success rate notebook 04 asserts between `ours` and `no_embedding`: more than 20 episodes of noise explain.
+CLEAR_MARGIN = 0.5
+#: Characters of the settings hash in a cache folder's name.
+HASH_CHARS = 12
+
+
+def data_dir() -> Path:
+    """The repository's ``data/`` folder, wherever the caller's working directory is."""
+    import labkit
+
+    return Path(labkit.__file__).resolve().parents[1] / "data"
+
+
+#: Environment variable that moves the notebooks' cache elsewhere (a fresh, empty one for the
+#: cold-cache timings of ``benchmarks/notebook_times.py``, or a bigger disk).
+CACHE_ENV = "LABKIT_NOTEBOOK_CACHE"
+
+
+def cache_dir() -> Path:
+    """``data/cache/`` (or ``$LABKIT_NOTEBOOK_CACHE``): everything in it can be deleted and is made again on demand."""
+    override = os.environ.get(CACHE_ENV)
+    return Path(override) if override else data_dir() / "cache"
+
+
+def settings_hash(settings: dict[str, Any]) -> str:
+    """A short hash of ``settings`` (JSON, sorted keys) and the labkit version."""
+    import labkit
+
+    text = json.dumps({"settings": settings, "labkit_version": labkit.__version__}, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:HASH_CHARS]
+
+
+def cache_folder(kind: str, settings: dict[str, Any]) -> Path:
+    """``data/cache/<kind>-<hash>``: where the result of ``settings`` lives (not created here)."""
+    return cache_dir() / f"{kind}-{settings_hash(settings)}"
+
+
+def shown(path: Path) -> Path:
+    """``path`` relative to the working directory (what a notebook may print), else as given."""
+    try:
+        return Path(os.path.relpath(path))
+    except ValueError:  # another drive on Windows
+        return path
+
+
+def cached_demos(n: int = NOTEBOOK_DEMOS, seed: int = 0, image_size: tuple[int, int] = NOTEBOOK_OBSERVATION_SIZE,
+                 n_distractors: int = 1, workers: int = NOTEBOOK_WORKERS):
+    """The first ``n`` successful oracle demonstrations for these settings, collected once.
+
+    Returns a :class:`labkit.DemoDataset` of ``data/cache/demos-<hash>/``; a second call (or
+    another notebook) with the same settings only reads the files.
+    """
+    from labkit.demos import collect_demos, collection_settings
+
+    # everything a collection depends on, the oracle's waypoint settings included
+    settings = {"n": int(n), **collection_settings(seed, n_distractors, {"image_size": tuple(image_size)})}
+    folder = cache_folder("demos", settings)
+    return collect_demos(shown(folder), n, seed=seed, workers=workers, n_distractors=n_distractors,
+                         image_size=tuple(image_size))
+
+
+def cached_train(config, demos, recipe="notebook", epochs: int | None = None, seed: int = 0,
+                 eval_every: int | None = None, eval_episodes: int = NOTEBOOK_EVAL_EPISODES,
+                 n_distractors: int = 1):
+    """:func:`labkit.training.train` into ``data/cache/train-<hash>/``: trained once, then loaded.
+
+    ``config``: a name of :data:`labkit.policy.CONFIGS` or a ``PolicyConfig``; ``demos``: a
+    :class:`labkit.DemoDataset`. The hash covers the config, the recipe, the epochs, the seed, the
+    evaluation settings and the demonstrations' own settings. Returns the ``TrainResult``.
+    """
+    from labkit.policy import PolicyConfig, get_config
+    from labkit.progress import note
+    from labkit.training import get_recipe, train
+
+    recipe = get_recipe(recipe)
+    epochs = recipe.epochs if epochs is None else int(epochs)
+    eval_every = recipe.eval_every if eval_every is None else int(eval_every)
+    settings = {
+        # the config's fields, not its name: a changed network is a new cache entry
+        "config": dataclasses.asdict(config if isinstance(config, PolicyConfig) else get_config(config)),
+        "recipe": dataclasses.asdict(recipe), "epochs": epochs, "seed": int(seed), "eval_every": eval_every,
+        "eval_episodes": int(eval_episodes), "n_distractors": int(n_distractors),
+        "demos": {"settings": demos.meta.get("settings"), "episodes": int(demos.episodes)},
+    }
+    folder = cache_folder("train", settings)
+    note(f"{'loading' if (folder / 'history.json').exists() else 'training'} {shown(folder)}")
+    return train(config, demos, epochs=epochs, eval_every=eval_every, eval_episodes=eval_episodes, seed=seed,
+                 out=folder, recipe=recipe, n_distractors=n_distractors)
