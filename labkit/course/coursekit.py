@@ -11,7 +11,7 @@ working directory and the same environment (:func:`notebook_env`, which ``confte
 too). :func:`execute_notebook` records outputs that way.
 
 An unanswered exercise raises ``NotImplementedError`` with a hint: its check cell (a
-``labkit.checks`` call, tagged :data:`RAISES_TAG`) shows it, and the notebook goes on. A notebook
+``labkit.course.checks`` call, tagged :data:`RAISES_TAG`) shows it, and the notebook goes on. A notebook
 calls exercise functions through :func:`exercise`, so the rest of it still runs on labkit's
 reference implementation.
 
@@ -214,7 +214,7 @@ def student_notebook(nb: NotebookNode) -> NotebookNode:
 
 #: The version of nbgrader's cell metadata (``metadata.nbgrader``) that nbgrader 0.9 reads and writes.
 NBGRADER_SCHEMA_VERSION = 3
-#: Points of an exercise's check cell (a ``labkit.checks`` call): all or nothing, like the check.
+#: Points of an exercise's check cell (a ``labkit.course.checks`` call): all or nothing, like the check.
 EXERCISE_POINTS = 1
 #: Points of a cell whose test is the instructor's hidden asserts (the homework's last cell).
 HOMEWORK_POINTS = 1
@@ -245,7 +245,7 @@ def nbgrader_cell_metadata(nb: NotebookNode) -> list[dict[str, Any] | None]:
     Why: ``nbgrader generate_assignment`` refuses a solution region outside a solution cell and
     hidden tests outside a grade cell; the roles follow from the course's structure, so they are
     computed here and never typed by hand. A code cell with a solution region is an answer cell
-    (grade_id: the first function it defines), one that calls ``labkit.checks`` or holds hidden
+    (grade_id: the first function it defines), one that calls ``labkit.course.checks`` or holds hidden
     tests is an autograded test (``test_<function>``: the checked function, else the answer
     before it), and one that calls :func:`exercise` is read-only (``use_<function>``), so that
     autograding restores it and the rest of the notebook runs on what the check judged.

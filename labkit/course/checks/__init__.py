@@ -14,9 +14,9 @@ on). Every check runs in milliseconds, except :func:`check_algorithm_1`, which r
 small real episodes (about a second).
 
 One module per notebook, named after the stage it checks: notebook 01's checks are in
-``labkit/checks/env.py``, notebook 04's in ``labkit/checks/embedding.py``; what they share (the
-error, tolerances, wording) is in ``labkit/checks/common.py``. Every check is imported here, so
-``labkit.checks.check_...`` is the name a notebook uses.
+``labkit/course/checks/env.py``, notebook 04's in ``labkit/course/checks/embedding.py``; what they share (the
+error, tolerances, wording) is in ``labkit/course/checks/common.py``. Every check is imported here, so
+``labkit.course.checks.check_...`` is the name a notebook uses (``labkit.checks.check_...``, its alias, too).
 """
 
 from labkit.course.checks.common import CheckFailed
