@@ -285,3 +285,16 @@ def _resume(last: Path, settings: dict[str, Any], policy: Policy, optimizer, sch
         optimizer.load_state_dict(extra["optimizer"])
         schedule.load_state_dict(extra["schedule"])
     return int(extra["epoch"]), list(extra["history"]), extra["best"]
+
+
+def resolve_schedule(recipe: str | Recipe = DEFAULT_RECIPE, epochs: int | None = None,
+                     eval_every: int | None = None) -> tuple[Recipe, int, int]:
+    """``(recipe, epochs, eval_every)`` as :func:`train` runs them: the recipe's own for what is not given.
+
+    For callers that must know a run's schedule before training, e.g. to name its folder
+    (:func:`labkit.course.cache.cached_train`).
+    """
+    recipe = get_recipe(recipe)
+    epochs = recipe.epochs if epochs is None else int(epochs)
+    eval_every = recipe.eval_every if eval_every is None else int(eval_every)
+    return recipe, epochs, eval_every

@@ -419,3 +419,76 @@ def test_check_average_success(capsys: pytest.CaptureFixture[str]) -> None:
     fails(checks.check_average_success, strict, "from epoch 10", "leaves out")
     fails(checks.check_average_success, zeros, "as 0 %")
     fails(checks.check_average_success, lambda h, e: max(r.get("success_rate", 0) for r in h), "average")
+
+
+# --------------------------------------------------------------------------- time limit (issue 17)
+
+
+def test_a_check_stops_an_answer_that_loops_forever(monkeypatch: pytest.MonkeyPatch) -> None:
+    from labkit.course.checks import common
+
+    monkeypatch.setattr(common, "TIME_LIMIT_S", 0.5)
+
+    def my_release_rule(release, held, under):
+        while True:
+            pass
+
+    with pytest.raises(CheckFailed, match=r"your function ran for more than 0\.5 s: does it loop forever\?"):
+        checks.check_release_rule(my_release_rule)
+
+
+def test_the_limit_is_not_swallowed_by_the_answer(monkeypatch: pytest.MonkeyPatch) -> None:
+    """An answer that catches every Exception in its loop is stopped all the same."""
+    from labkit.course.checks import common
+
+    monkeypatch.setattr(common, "TIME_LIMIT_S", 0.5)
+
+    def my_cosine_similarity(a, b):
+        while True:
+            try:
+                pass
+            except Exception:
+                pass
+
+    with pytest.raises(CheckFailed, match="does it loop forever"):
+        checks.check_cosine_similarity(my_cosine_similarity)
+
+
+def test_the_limit_leaves_the_alarm_as_it_was(capsys: pytest.CaptureFixture[str]) -> None:
+    import signal
+
+    before = signal.getsignal(signal.SIGALRM)
+    passes(checks.check_success_interval, evaluation_success_interval(), capsys)
+    assert signal.getsignal(signal.SIGALRM) is before
+    assert signal.getitimer(signal.ITIMER_REAL) == (0.0, 0.0)
+
+
+def test_outside_the_main_thread_a_check_runs_without_a_limit(capsys: pytest.CaptureFixture[str]) -> None:
+    import threading
+
+    errors: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            checks.check_success_interval(evaluation_success_interval())
+        except BaseException as error:  # noqa: BLE001 - reported below
+            errors.append(error)
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    thread.join()
+    assert errors == []
+    assert "cases pass" in capsys.readouterr().out
+
+
+def test_every_check_has_a_time_limit() -> None:
+    for name in checks.__all__:
+        if name.startswith("check_"):
+            check = getattr(checks, name)
+            assert check.__code__.co_name == "limited" and check.__wrapped__.__name__ == name, f"{name} has no @time_limit"
+
+
+def evaluation_success_interval():
+    from labkit.evaluation import success_interval
+
+    return success_interval

@@ -7,7 +7,8 @@ version) can be reused by any later notebook that asks for the same thing, and a
 setting lands in a new folder instead of silently reusing stale work.
 
 Both helpers are thin: :func:`labkit.collect_demos` and :func:`labkit.training.train` already
-resume from a folder, so a "hit" is a resume that finds nothing left to do.
+resume from a folder, so a "hit" is a resume that finds nothing left to do; the recipe's defaults
+come from :func:`labkit.training.resolve_schedule`, as ``train`` applies them.
 
 Paths are resolved against the repository's ``data/`` folder (notebooks run with their own folder
 as working directory) and shown relative to the working directory, so stored notebook outputs
@@ -103,11 +104,9 @@ def cached_train(config, demos, recipe="notebook", epochs: int | None = None, se
     """
     from labkit.policy import PolicyConfig, get_config
     from labkit.progress import note
-    from labkit.training import get_recipe, train
+    from labkit.training import resolve_schedule, train
 
-    recipe = get_recipe(recipe)
-    epochs = recipe.epochs if epochs is None else int(epochs)
-    eval_every = recipe.eval_every if eval_every is None else int(eval_every)
+    recipe, epochs, eval_every = resolve_schedule(recipe, epochs, eval_every)  # train's own defaults
     settings = {
         # the config's fields, not its name: a changed network is a new cache entry
         "config": dataclasses.asdict(config if isinstance(config, PolicyConfig) else get_config(config)),

@@ -1,4 +1,10 @@
-"""Checks of notebook 03, collecting demonstrations (`labkit.demos`): the failure filter, Algorithm 1."""
+"""Checks of notebook 03, ``03_collecting_demos.ipynb``: collecting demonstrations, stage module :mod:`labkit.demos`.
+
+The reference functions a student replaces, each with its check:
+
+- :func:`labkit.episodes.failure_reason` (the failure filter f_eval): :func:`check_failure_filter`
+- :func:`labkit.demos.algorithm_1` (the paper's Algorithm 1): :func:`check_algorithm_1`
+"""
 
 from __future__ import annotations
 
@@ -6,7 +12,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from labkit.course.checks.common import CheckFailed, call_answer, passed
+from labkit.course.checks.common import CheckFailed, call_answer, passed, time_limit
 
 __all__ = ["HURRIED_MOVE_STEPS", "check_failure_filter", "check_algorithm_1"]
 
@@ -21,6 +27,7 @@ def _episode(successes: Sequence[bool], failure: str | None = None) -> tuple[lis
     return actions, infos
 
 
+@time_limit()
 def check_failure_filter(fn: Callable[[list[dict], list[dict]], str | None]) -> None:
     """Check ``fn(actions, infos) -> None`` (keep) or a reason (drop), line 10 of Algorithm 1.
 
@@ -59,66 +66,92 @@ def check_failure_filter(fn: Callable[[list[dict], list[dict]], str | None]) -> 
 HURRIED_MOVE_STEPS = 90
 #: The smallest image the env renders; the check only compares the episodes.
 CHECK_IMAGE_SIZE = (16, 32)
+#: Seconds check_algorithm_1 may run: it rolls out a few small real episodes (about a second; slow laptops more).
+ALGORITHM_1_TIME_LIMIT_S = 120.0
 
 
+@time_limit(ALGORITHM_1_TIME_LIMIT_S)
 def check_algorithm_1(fn: Callable[..., tuple[list, list]]) -> None:
     """Check ``fn(env, n, seed) -> (kept, failed)`` against labkit's Algorithm 1 on a hurried arm.
 
     The arm gets :data:`HURRIED_MOVE_STEPS` physics steps per move, so some attempts fail and the
     answer must drop them. The reference is :func:`labkit.demos.algorithm_1`.
     """
-    from labkit.demos import algorithm_1, episode_seed
     from labkit.env import PutInEnv
-    from labkit.oracle import run_episode
 
     env = PutInEnv(image_size=CHECK_IMAGE_SIZE, move_step_budget=HURRIED_MOVE_STEPS)
     try:
         for n, seed in ((3, 0), (2, 3)):
-            want_kept, want_failed = algorithm_1(env, n, seed=seed)
-            if not want_failed:
-                raise RuntimeError("check_algorithm_1's scenario has no failed attempt any more: "
-                                   "labkit changed; pick HURRIED_MOVE_STEPS or the seeds again")
-            on = (f"n={n}, seed={seed}, with an arm given {HURRIED_MOVE_STEPS} physics steps per move "
-                  f"(attempts {want_failed} fail)")
-            result = call_answer("algorithm_1", fn, env, n, seed=seed, on=f"for {on}")
-            try:
-                kept, failed = result
-                attempts = [int(k[0]) for k in kept]
-                failed = [int(k) for k in failed]
-            except (TypeError, ValueError, IndexError):
-                raise CheckFailed(f"algorithm_1 returned {type(result).__name__} for {on}; return (kept, failed): "
-                                  "kept a list of (attempt, observations, actions), failed a list of attempt "
-                                  "indices") from None
-            reference = {k: (o, a) for k, o, a in want_kept}
-            for entry in kept:
-                try:
-                    k, observations, actions = entry
-                except (TypeError, ValueError):
-                    raise CheckFailed(f"algorithm_1 kept {type(entry).__name__} entries for {on}; each is "
-                                      "(attempt, observations, actions)") from None
-                k = int(k)
-                if k not in reference:
-                    want_obs, want_actions, _ = run_episode(env, seed=episode_seed(seed, k))
-                    reference[k] = (want_obs, want_actions)
-                want_obs, want_actions = reference[k]
-                same = (len(actions) == len(want_actions) and len(observations) == len(want_obs)
-                        and all(np.array_equal(a["pos"], b["pos"]) for a, b in zip(actions, want_actions))
-                        and all(np.array_equal(o["rgb_top"], b["rgb_top"]) for o, b in zip(observations, want_obs)))
-                if not same:
-                    raise CheckFailed(f"attempt {k} kept by algorithm_1 for {on} is not the oracle's episode of "
-                                      "that attempt: roll attempt k out with oracle.run_episode(env, "
-                                      "seed=demos.episode_seed(seed, k)) and keep its observations and actions")
-            wrongly_kept = sorted(set(attempts) & set(want_failed))
-            if wrongly_kept:
-                raise CheckFailed(f"algorithm_1 kept attempt(s) {wrongly_kept} for {on}, which f_eval "
-                                  "rejects; only trajectories that pass the failure filter enter the dataset")
-            if len(attempts) != n:
-                raise CheckFailed(f"algorithm_1 kept {len(attempts)} trajectories for {on}; it runs until "
-                                  "it has n successful ones")
-            if attempts != [k for k, _, _ in want_kept] or failed != want_failed:
-                raise CheckFailed(f"algorithm_1 kept attempts {attempts} and counted {failed} as failed for "
-                                  f"{on}; attempts k = 0, 1, 2, … are tried in order, the first n successful "
-                                  "ones are kept, and every failed attempt before the last kept one is counted")
+            _check_algorithm_1_case(fn, env, n, seed)
     finally:
         env.close()
     return passed("algorithm_1", 2)
+
+
+def _check_algorithm_1_case(fn: Callable[..., tuple[list, list]], env, n: int, seed: int) -> None:
+    """One scenario of :func:`check_algorithm_1`: ``n`` demonstrations from ``seed``, some attempts failing."""
+    from labkit.demos import algorithm_1
+
+    want_kept, want_failed = algorithm_1(env, n, seed=seed)
+    if not want_failed:
+        raise RuntimeError("check_algorithm_1's scenario has no failed attempt any more: "
+                           "labkit changed; pick HURRIED_MOVE_STEPS or the seeds again")
+    on = (f"n={n}, seed={seed}, with an arm given {HURRIED_MOVE_STEPS} physics steps per move "
+          f"(attempts {want_failed} fail)")
+    kept, attempts, failed = _algorithm_1_answer(call_answer("algorithm_1", fn, env, n, seed=seed, on=f"for {on}"), on)
+    _check_kept_episodes(env, kept, {k: (o, a) for k, o, a in want_kept}, seed, on)
+    _check_kept_attempts(attempts, failed, [k for k, _, _ in want_kept], want_failed, n, on)
+
+
+def _algorithm_1_answer(result: object, on: str) -> tuple[list, list[int], list[int]]:
+    """``(kept, kept attempt indices, failed attempt indices)`` of an answer; feedback if it is not that shape."""
+    try:
+        kept, failed = result
+        attempts = [int(k[0]) for k in kept]
+        failed = [int(k) for k in failed]
+    except (TypeError, ValueError, IndexError):
+        raise CheckFailed(f"algorithm_1 returned {type(result).__name__} for {on}; return (kept, failed): "
+                          "kept a list of (attempt, observations, actions), failed a list of attempt "
+                          "indices") from None
+    return kept, attempts, failed
+
+
+def _check_kept_episodes(env, kept: list, reference: dict, seed: int, on: str) -> None:
+    """Every kept entry is the oracle's episode of its attempt (``reference``: attempt → (observations, actions))."""
+    from labkit.demos import episode_seed
+    from labkit.oracle import run_episode
+
+    for entry in kept:
+        try:
+            k, observations, actions = entry
+        except (TypeError, ValueError):
+            raise CheckFailed(f"algorithm_1 kept {type(entry).__name__} entries for {on}; each is "
+                              "(attempt, observations, actions)") from None
+        k = int(k)
+        if k not in reference:
+            want_obs, want_actions, _ = run_episode(env, seed=episode_seed(seed, k))
+            reference[k] = (want_obs, want_actions)
+        want_obs, want_actions = reference[k]
+        same = (len(actions) == len(want_actions) and len(observations) == len(want_obs)
+                and all(np.array_equal(a["pos"], b["pos"]) for a, b in zip(actions, want_actions))
+                and all(np.array_equal(o["rgb_top"], b["rgb_top"]) for o, b in zip(observations, want_obs)))
+        if not same:
+            raise CheckFailed(f"attempt {k} kept by algorithm_1 for {on} is not the oracle's episode of "
+                              "that attempt: roll attempt k out with oracle.run_episode(env, "
+                              "seed=demos.episode_seed(seed, k)) and keep its observations and actions")
+
+
+def _check_kept_attempts(attempts: list[int], failed: list[int], want_attempts: list[int], want_failed: list[int],
+                         n: int, on: str) -> None:
+    """The right attempts kept (none that f_eval rejects, exactly ``n``, the first successful ones) and counted failed."""
+    wrongly_kept = sorted(set(attempts) & set(want_failed))
+    if wrongly_kept:
+        raise CheckFailed(f"algorithm_1 kept attempt(s) {wrongly_kept} for {on}, which f_eval "
+                          "rejects; only trajectories that pass the failure filter enter the dataset")
+    if len(attempts) != n:
+        raise CheckFailed(f"algorithm_1 kept {len(attempts)} trajectories for {on}; it runs until "
+                          "it has n successful ones")
+    if attempts != want_attempts or failed != want_failed:
+        raise CheckFailed(f"algorithm_1 kept attempts {attempts} and counted {failed} as failed for "
+                          f"{on}; attempts k = 0, 1, 2, … are tried in order, the first n successful "
+                          "ones are kept, and every failed attempt before the last kept one is counted")

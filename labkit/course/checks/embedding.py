@@ -1,15 +1,23 @@
-"""Checks of notebook 04, object embeddings (`labkit.embedding`, `labkit.policy`): the aligned input, workspace units, the loss of equations (1)-(3)."""
+"""Checks of notebook 04, ``04_object_embeddings.ipynb``: object embeddings (§3.3.1), stage module :mod:`labkit.embedding`.
+
+The reference functions a student replaces, each with its check (the last two live in :mod:`labkit.policy`):
+
+- :func:`labkit.embedding.aligned_input` (F = [I; M']: the image and its embedded masks): :func:`check_aligned_input`
+- :func:`labkit.policy.normalize_pos` (positions in workspace units): :func:`check_normalize_pos`
+- :func:`labkit.policy.bc_loss` (the loss of equations (1)-(3)): :func:`check_bc_loss`
+"""
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from typing import Any
 
-from labkit.course.checks.common import CheckFailed, TENSOR_ATOL, call_answer, passed, fmt
+from labkit.course.checks.common import CheckFailed, TENSOR_ATOL, call_answer, passed, fmt, time_limit
 
 __all__ = ["check_aligned_input", "check_normalize_pos", "check_bc_loss"]
 
 
+@time_limit()
 def check_aligned_input(fn: Callable[..., Any]) -> None:
     """Check ``fn(rgb, masks, table) -> F = [I; M']`` on small made-up images, with and without a table.
 
@@ -65,6 +73,7 @@ def check_aligned_input(fn: Callable[..., Any]) -> None:
     return passed("aligned_input", cases)
 
 
+@time_limit()
 def check_normalize_pos(fn: Callable[[Any], Any]) -> None:
     """Check ``fn(pos_m) -> workspace units``: each workspace axis [low, high] mapped onto [-1, 1].
 
@@ -104,17 +113,42 @@ def check_normalize_pos(fn: Callable[[Any], Any]) -> None:
     return passed("normalize_pos", len(cases))
 
 
+#: What each term of the loss is, by the paper's equation (feedback for a wrong term).
+BC_LOSS_EQUATIONS = {"pos": "(1): the mean over x, y, z of the squared differences (the 1/3)",
+                     "rot": "(2): the mean over the 4 quaternion numbers of the squared differences (the 1/4)",
+                     "release": "(3): the squared difference of the release flags"}
+
+
+@time_limit()
 def check_bc_loss(fn: Callable[..., Any]) -> None:
     """Check ``fn(pred, target, weights) -> (total, {"pos", "rot", "release"})``, equations (1)–(3).
 
     The reference is :func:`labkit.policy.bc_loss`.
     """
-    import torch
-
     from labkit.policy import bc_loss
 
+    cases = _bc_loss_cases()
+    for situation, p, t, weights in cases:
+        p = {k: v.clone().requires_grad_(True) for k, v in p.items()}
+        result = call_answer("bc_loss", fn, p, {k: v.clone() for k, v in t.items()}, weights, on=f"for {situation}")
+        want_total, want_terms = bc_loss({k: v.detach() for k, v in p.items()}, t, weights)
+        total, got_terms = _bc_loss_answer(result, situation)
+        for key, got in got_terms.items():
+            _check_bc_loss_term(key, got, want_terms[key], t, situation)
+        _check_bc_loss_total(total, want_total, situation)
+    return passed("bc_loss", len(cases))
+
+
+#: The batch size of :func:`check_bc_loss`'s cases.
+BC_LOSS_BATCH = 5
+
+
+def _bc_loss_cases() -> list[tuple[str, dict, dict, tuple[float, float, float]]]:
+    """``(situation, prediction, target, weights)`` of each case: seeded random tensors of a batch of 5."""
+    import torch
+
     generator = torch.Generator().manual_seed(2)
-    batch = 5
+    batch = BC_LOSS_BATCH
 
     def draw(*shape: int) -> torch.Tensor:
         return torch.randn(*shape, generator=generator)
@@ -122,52 +156,63 @@ def check_bc_loss(fn: Callable[..., Any]) -> None:
     target = {"pos": draw(batch, 3), "rot": draw(batch, 4), "release": (draw(batch) > 0).float()}
     pred = {"pos": draw(batch, 3), "rot": draw(batch, 4), "release": draw(batch)}
     column = dict(target, release=target["release"].reshape(batch, 1))  # as a DemoDataset batch holds it
-    cases = [("a batch of 5, equal weights", pred, target, (1.0, 1.0, 1.0)),
-             ("a batch of 5, weights (2, 0.5, 3)", pred, target, (2.0, 0.5, 3.0)),
-             ("a batch of 5 whose target release has shape (5, 1) and prediction shape (5,)",
-              pred, column, (1.0, 1.0, 1.0))]
-    equation = {"pos": "(1): the mean over x, y, z of the squared differences (the 1/3)",
-                "rot": "(2): the mean over the 4 quaternion numbers of the squared differences (the 1/4)",
-                "release": "(3): the squared difference of the release flags"}
-    for situation, p, t, weights in cases:
-        p = {k: v.clone().requires_grad_(True) for k, v in p.items()}
-        result = call_answer("bc_loss", fn, p, {k: v.clone() for k, v in t.items()}, weights, on=f"for {situation}")
-        want_total, want_terms = bc_loss({k: v.detach() for k, v in p.items()}, t, weights)
-        try:
-            total, terms = result
-            got_terms = {key: terms[key] for key in ("pos", "rot", "release")}
-        except (TypeError, ValueError, KeyError):
-            raise CheckFailed(f"bc_loss returned {type(result).__name__} for {situation}; return (total, terms) "
-                              "with terms a dict of the 'pos', 'rot' and 'release' losses") from None
-        for key, got in got_terms.items():
-            got = torch.as_tensor(got).detach().float()
-            want = want_terms[key]
-            if got.numel() != 1:
-                raise CheckFailed(f"the {key} term of bc_loss for {situation} has shape {tuple(got.shape)}; "
-                                  "each term is one number, averaged over the batch")
-            if torch.allclose(got.reshape(()), want, atol=TENSOR_ATOL):
-                continue
-            width = {"pos": 3, "rot": 4, "release": 1}[key]
-            ratio = float(got.reshape(())) / float(want)
-            if width > 1 and abs(ratio - width) < 1e-4:
-                mistake = f"it sums the {width} squared differences instead of averaging them"
-            elif abs(ratio - batch) < 1e-4:
-                mistake = "it sums over the batch instead of averaging"
-            elif abs(float(got.reshape(())) ** 2 - float(want)) < TENSOR_ATOL:
-                mistake = "it takes a square root: the L2 loss here is the squared error itself"
-            elif key == "release" and t["release"].dim() == 2:
-                mistake = ("a (5, 1) target minus a (5,) prediction broadcasts to (5, 5): flatten both "
-                           "release tensors first")
-            else:
-                mistake = "it is not what the equation says"
-            raise CheckFailed(f"the {key} term of bc_loss for {situation} is wrong: {mistake}. Equation "
-                              f"{equation[key]}, averaged over the batch.")
-        total = torch.as_tensor(total)
-        if total.numel() != 1 or not torch.allclose(total.detach().float().reshape(()), want_total, atol=TENSOR_ATOL):
-            raise CheckFailed(f"bc_loss's total for {situation} is wrong although its three terms are right: "
-                              "the loss is the weighted sum w_pos·L_pos + w_rot·L_rot + w_release·L_release")
-        if not total.requires_grad:
-            raise CheckFailed(f"bc_loss's total for {situation} carries no gradient: compute it with torch "
-                              "operations on the prediction (no .item(), no numpy), so training can "
-                              "backpropagate through it")
-    return passed("bc_loss", len(cases))
+    return [("a batch of 5, equal weights", pred, target, (1.0, 1.0, 1.0)),
+            ("a batch of 5, weights (2, 0.5, 3)", pred, target, (2.0, 0.5, 3.0)),
+            ("a batch of 5 whose target release has shape (5, 1) and prediction shape (5,)",
+             pred, column, (1.0, 1.0, 1.0))]
+
+
+def _bc_loss_answer(result: Any, situation: str) -> tuple[Any, dict[str, Any]]:
+    """``(total, {"pos", "rot", "release"})`` of an answer; feedback if it is not that shape."""
+    try:
+        total, terms = result
+        got_terms = {key: terms[key] for key in ("pos", "rot", "release")}
+    except (TypeError, ValueError, KeyError):
+        raise CheckFailed(f"bc_loss returned {type(result).__name__} for {situation}; return (total, terms) "
+                          "with terms a dict of the 'pos', 'rot' and 'release' losses") from None
+    return total, got_terms
+
+
+def _check_bc_loss_term(key: str, got: Any, want: Any, target: dict, situation: str) -> None:
+    """One term is one number equal to the reference's; else the common mistake that explains it."""
+    import torch
+
+    got = torch.as_tensor(got).detach().float()
+    if got.numel() != 1:
+        raise CheckFailed(f"the {key} term of bc_loss for {situation} has shape {tuple(got.shape)}; "
+                          "each term is one number, averaged over the batch")
+    if torch.allclose(got.reshape(()), want, atol=TENSOR_ATOL):
+        return
+    mistake = _bc_loss_term_mistake(key, float(got.reshape(())), float(want), target)
+    raise CheckFailed(f"the {key} term of bc_loss for {situation} is wrong: {mistake}. Equation "
+                      f"{BC_LOSS_EQUATIONS[key]}, averaged over the batch.")
+
+
+def _bc_loss_term_mistake(key: str, got: float, want: float, target: dict) -> str:
+    """Which common mistake gives ``got`` instead of ``want`` for the ``key`` term."""
+    width = {"pos": 3, "rot": 4, "release": 1}[key]
+    ratio = got / want
+    if width > 1 and abs(ratio - width) < 1e-4:
+        return f"it sums the {width} squared differences instead of averaging them"
+    if abs(ratio - BC_LOSS_BATCH) < 1e-4:
+        return "it sums over the batch instead of averaging"
+    if abs(got ** 2 - want) < TENSOR_ATOL:
+        return "it takes a square root: the L2 loss here is the squared error itself"
+    if key == "release" and target["release"].dim() == 2:
+        return ("a (5, 1) target minus a (5,) prediction broadcasts to (5, 5): flatten both "
+                "release tensors first")
+    return "it is not what the equation says"
+
+
+def _check_bc_loss_total(total: Any, want_total: Any, situation: str) -> None:
+    """The total is the weighted sum of the terms, one number that carries a gradient."""
+    import torch
+
+    total = torch.as_tensor(total)
+    if total.numel() != 1 or not torch.allclose(total.detach().float().reshape(()), want_total, atol=TENSOR_ATOL):
+        raise CheckFailed(f"bc_loss's total for {situation} is wrong although its three terms are right: "
+                          "the loss is the weighted sum w_pos·L_pos + w_rot·L_rot + w_release·L_release")
+    if not total.requires_grad:
+        raise CheckFailed(f"bc_loss's total for {situation} carries no gradient: compute it with torch "
+                          "operations on the prediction (no .item(), no numpy), so training can "
+                          "backpropagate through it")

@@ -1,4 +1,11 @@
-"""Checks of notebook 01, the simulator (`labkit.env`): the release rule, the container frame, resting inside."""
+"""Checks of notebook 01, ``01_build_the_env.ipynb``: the simulator, stage module :mod:`labkit.env`.
+
+The reference functions a student replaces, each with its check:
+
+- :func:`labkit.env.release_rule` (what the suction cup holds after an action): :func:`check_release_rule`
+- :func:`labkit.env.to_container_frame` (a point in a container's frame): :func:`check_to_container_frame`
+- :func:`labkit.env.rests_inside` (the success test): :func:`check_rests_inside`
+"""
 
 from __future__ import annotations
 
@@ -7,11 +14,12 @@ from collections.abc import Callable
 import numpy as np
 
 from labkit.catalog import Item
-from labkit.course.checks.common import CheckFailed, STAR, PAN, call_answer, passed, fmt, close, item_text
+from labkit.course.checks.common import CheckFailed, STAR, PAN, call_answer, passed, fmt, close, item_text, time_limit
 
 __all__ = ["check_release_rule", "check_to_container_frame", "check_rests_inside"]
 
 
+@time_limit()
 def check_release_rule(fn: Callable[[int, Item | None, Item | None], Item | None]) -> None:
     """Check ``fn(release, held, touched) -> held after the action`` against the suction cup's rule.
 
@@ -65,6 +73,7 @@ def _tilt_quat_xyzw(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.nda
                      cr * cp * sy - sr * sp * cy, cr * cp * cy + sr * sp * sy])
 
 
+@time_limit()
 def check_to_container_frame(fn: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]) -> None:
     """Check ``fn(obj_pos, container_pos, container_quat) -> position in the container's frame``.
 
@@ -110,6 +119,7 @@ def check_to_container_frame(fn: Callable[[np.ndarray, np.ndarray, np.ndarray], 
     return passed("to_container_frame", len(cases))
 
 
+@time_limit()
 def check_rests_inside(fn: Callable[..., bool]) -> None:
     """Check ``fn(local_pos, inner_half_extent_m, floor_m, z_tolerance_m=...) -> bool``.
 

@@ -1,4 +1,10 @@
-"""Checks of notebook 07, the full experiment (`labkit.evaluation`, `labkit.experiment`): the Wilson interval, best vs average."""
+"""Checks of notebook 07, ``07_full_experiment.ipynb``: the full experiment, stage module :mod:`labkit.experiment`.
+
+The reference functions a student replaces, each with its check:
+
+- :func:`labkit.evaluation.success_interval` (the Wilson interval of a success rate): :func:`check_success_interval`
+- :func:`labkit.experiment.average_success` (the mean validation success from an epoch on, not the best): :func:`check_average_success`
+"""
 
 from __future__ import annotations
 
@@ -6,11 +12,12 @@ from collections.abc import Callable
 
 import numpy as np
 
-from labkit.course.checks.common import CheckFailed, ATOL, call_answer, passed, close
+from labkit.course.checks.common import CheckFailed, ATOL, call_answer, passed, close, time_limit
 
 __all__ = ["check_success_interval", "check_average_success"]
 
 
+@time_limit()
 def check_success_interval(fn: Callable[[int, int], tuple[float, float]]) -> None:
     """Check ``fn(successes, episodes) -> (low, high)``: the Wilson score 95 % interval of a success rate.
 
@@ -46,6 +53,7 @@ def check_success_interval(fn: Callable[[int, int], tuple[float, float]]) -> Non
     return passed("success_interval", len(cases))
 
 
+@time_limit()
 def check_average_success(fn: Callable[[list[dict], int], float]) -> None:
     """Check ``fn(history, from_epoch) -> float``: mean validation success of the evaluations at epochs >= from_epoch.
 

@@ -1,4 +1,10 @@
-"""Checks of notebook 06, language conditioning (`labkit.language`): mean pooling, cosine similarity."""
+"""Checks of notebook 06, ``06_language_conditioning.ipynb``: a frozen language model (§3.3.3), stage module :mod:`labkit.language`.
+
+The reference functions a student replaces, each with its check:
+
+- :func:`labkit.language.mean_pool` (the sentence vector): :func:`check_mean_pool`
+- :func:`labkit.language.cosine_similarity` (how close two instruction vectors are): :func:`check_cosine_similarity`
+"""
 
 from __future__ import annotations
 
@@ -7,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from labkit.course.checks.common import CheckFailed, TENSOR_ATOL, call_answer, passed
+from labkit.course.checks.common import CheckFailed, TENSOR_ATOL, call_answer, passed, time_limit
 
 __all__ = ["check_cosine_similarity", "check_mean_pool"]
 
@@ -23,6 +29,7 @@ def _as_tensor(got: Any) -> Any:
     return None
 
 
+@time_limit()
 def check_cosine_similarity(fn: Callable[[Any, Any], Any]) -> None:
     """Check ``fn(a, b) -> (n, m)`` cosines between the rows of ``a`` (n, d) and of ``b`` (m, d).
 
@@ -80,6 +87,7 @@ def check_cosine_similarity(fn: Callable[[Any, Any], Any]) -> None:
     return passed("cosine_similarity", len(cases))
 
 
+@time_limit()
 def check_mean_pool(fn: Callable[[Any, Any], Any]) -> None:
     """Check ``fn(token_vectors, attention_mask) -> (B, d)``: each text's mean over its real tokens.
 
@@ -91,14 +99,6 @@ def check_mean_pool(fn: Callable[[Any, Any], Any]) -> None:
     from labkit.language import mean_pool
 
     generator = torch.Generator().manual_seed(66)
-
-    def batch(lengths: Sequence[int], d: int) -> tuple[torch.Tensor, torch.Tensor]:
-        t = max(lengths)
-        vectors = torch.randn(len(lengths), t, d, generator=generator)
-        mask = torch.tensor([[1] * n + [0] * (t - n) for n in lengths], dtype=torch.int64)
-        vectors = vectors + 5.0 * (1 - mask).unsqueeze(-1)  # padding vectors are not zero in a transformer either
-        return vectors, mask
-
     # (the input in words, token lengths, d)
     cases = [
         ("one text of 3 tokens, no padding (B, T, d) = (1, 3, 4)", (3,), 4),
@@ -106,40 +106,64 @@ def check_mean_pool(fn: Callable[[Any, Any], Any]) -> None:
         ("three texts of 2, 4 and 3 tokens, padded to T = 4, d = 4", (2, 4, 3), 4),
     ]
     for what, lengths, d in cases:
-        vectors, mask = batch(lengths, d)
-        try:
-            got_raw = call_answer("mean_pool", fn, vectors.clone(), mask.clone(), on=f"for {what}")
-        except CheckFailed as failed:
-            if "must match the size" not in str(failed):
-                raise
-            raise CheckFailed(f"{failed}; the number of real tokens per text, (B,), divides (B, d) vectors only "
-                              "with its axis kept: sum(dim=1, keepdim=True)") from failed.__cause__
+        vectors, mask = _padded_batch(generator, lengths, d)
+        got_raw = _call_mean_pool(fn, vectors, mask, what)
         want = mean_pool(vectors, mask)
         got = _as_tensor(got_raw)
         if got is None:
             raise CheckFailed(f"mean_pool returned {type(got_raw).__name__} for {what}; return a tensor")
-        m = mask.unsqueeze(-1).float()
         if tuple(got.shape) != tuple(want.shape):
-            if tuple(got.shape) == tuple(mask.shape):
-                mistake = ("it averages over the vector axis (d); average over the token axis (dim 1), so each "
-                           "text keeps a d-dimensional vector")
-            else:
-                mistake = "the result is one d-dimensional vector per text, (B, d): average over the token axis (dim 1)"
-            raise CheckFailed(f"mean_pool returned shape {tuple(got.shape)} for {what}: {mistake}.")
+            raise CheckFailed(f"mean_pool returned shape {tuple(got.shape)} for {what}: "
+                              f"{_mean_pool_shape_mistake(got, mask)}.")
         if torch.allclose(got, want, atol=TENSOR_ATOL):
             continue
-        if torch.allclose(got, vectors.mean(dim=1), atol=1e-4):
-            mistake = ("the padding tokens are included: their vectors are not zero, so multiply by the mask "
-                       "before summing, m_t·h_t")
-        elif torch.allclose(got, (vectors * m).sum(dim=1) / vectors.shape[1], atol=1e-4):
-            mistake = ("it divides by T, the padded length, so a text in a batch with longer ones shrinks; divide "
-                       "by its number of real tokens, Σ_t m_t")
-        elif torch.allclose(got, (vectors * m).sum(dim=1), atol=1e-4):
-            mistake = "it is the sum over the real tokens; divide by their number, Σ_t m_t"
-        elif got.shape[1] == vectors.shape[1] and torch.allclose(
-                got, (vectors * m).sum(dim=2) / m.sum(dim=1), atol=1e-4):
-            mistake = "it sums over the vector axis (d); the mean runs over the token axis (dim 1)"
-        else:
-            mistake = "it is not Σ_t m_t h_t / Σ_t m_t, the mean of each text's real token vectors"
-        raise CheckFailed(f"mean_pool is wrong for {what}: {mistake}.")
+        raise CheckFailed(f"mean_pool is wrong for {what}: {_mean_pool_mistake(got, vectors, mask)}.")
     return passed("mean_pool", len(cases))
+
+
+def _padded_batch(generator: Any, lengths: Sequence[int], d: int) -> tuple[Any, Any]:
+    """(B, T, d) random token vectors and their (B, T) mask for texts of ``lengths`` tokens, padded to the longest."""
+    import torch
+
+    t = max(lengths)
+    vectors = torch.randn(len(lengths), t, d, generator=generator)
+    mask = torch.tensor([[1] * n + [0] * (t - n) for n in lengths], dtype=torch.int64)
+    vectors = vectors + 5.0 * (1 - mask).unsqueeze(-1)  # padding vectors are not zero in a transformer either
+    return vectors, mask
+
+
+def _call_mean_pool(fn: Callable[[Any, Any], Any], vectors: Any, mask: Any, what: str) -> Any:
+    """The answer on copies of the inputs; a size mismatch gets the keepdim hint."""
+    try:
+        return call_answer("mean_pool", fn, vectors.clone(), mask.clone(), on=f"for {what}")
+    except CheckFailed as failed:
+        if "must match the size" not in str(failed):
+            raise
+        raise CheckFailed(f"{failed}; the number of real tokens per text, (B,), divides (B, d) vectors only "
+                          "with its axis kept: sum(dim=1, keepdim=True)") from failed.__cause__
+
+
+def _mean_pool_shape_mistake(got: Any, mask: Any) -> str:
+    """Why an answer of the wrong shape has it."""
+    if tuple(got.shape) == tuple(mask.shape):
+        return ("it averages over the vector axis (d); average over the token axis (dim 1), so each "
+                "text keeps a d-dimensional vector")
+    return "the result is one d-dimensional vector per text, (B, d): average over the token axis (dim 1)"
+
+
+def _mean_pool_mistake(got: Any, vectors: Any, mask: Any) -> str:
+    """Which common mistake gives ``got``, of the right shape but the wrong values."""
+    import torch
+
+    m = mask.unsqueeze(-1).float()
+    if torch.allclose(got, vectors.mean(dim=1), atol=1e-4):
+        return ("the padding tokens are included: their vectors are not zero, so multiply by the mask "
+                "before summing, m_t·h_t")
+    if torch.allclose(got, (vectors * m).sum(dim=1) / vectors.shape[1], atol=1e-4):
+        return ("it divides by T, the padded length, so a text in a batch with longer ones shrinks; divide "
+                "by its number of real tokens, Σ_t m_t")
+    if torch.allclose(got, (vectors * m).sum(dim=1), atol=1e-4):
+        return "it is the sum over the real tokens; divide by their number, Σ_t m_t"
+    if got.shape[1] == vectors.shape[1] and torch.allclose(got, (vectors * m).sum(dim=2) / m.sum(dim=1), atol=1e-4):
+        return "it sums over the vector axis (d); the mean runs over the token axis (dim 1)"
+    return "it is not Σ_t m_t h_t / Σ_t m_t, the mean of each text's real token vectors"

@@ -1,4 +1,10 @@
-"""Checks of notebook 02, the oracle (`labkit.oracle`): a waypoint of the plan, the yaw quaternion."""
+"""Checks of notebook 02, ``02_the_oracle.ipynb``: the scripted expert, stage module :mod:`labkit.oracle`.
+
+The reference functions a student replaces, each with its check:
+
+- :func:`labkit.oracle.waypoint` (a waypoint of the oracle's plan): :func:`check_waypoint`
+- :func:`labkit.oracle.yaw_quat` (the tip pointing down, turned by a yaw, as a quaternion): :func:`check_yaw_quat`
+"""
 
 from __future__ import annotations
 
@@ -8,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from labkit.catalog import Instruction, Item
-from labkit.course.checks.common import CheckFailed, ATOL, STAR, PAN, call_answer, passed, fmt, close
+from labkit.course.checks.common import CheckFailed, ATOL, STAR, PAN, call_answer, passed, fmt, close, time_limit
 
 __all__ = ["check_waypoint", "check_yaw_quat"]
 
@@ -48,6 +54,7 @@ class PlanningScene:
         return self._pos[container] + [0.0, 0.0, self._height[container] + self._height[held] + clearance_m]
 
 
+@time_limit()
 def check_waypoint(fn: Callable[[Any, int], tuple[np.ndarray, int]]) -> None:
     """Check ``fn(env, step) -> (target, release)``, the oracle's plan, on two made-up scenes.
 
@@ -103,6 +110,7 @@ def check_waypoint(fn: Callable[[Any, int], tuple[np.ndarray, int]]) -> None:
     return passed("waypoint", cases)
 
 
+@time_limit()
 def check_yaw_quat(fn: Callable[[float], np.ndarray]) -> None:
     """Check ``fn(yaw_rad) -> quaternion (x, y, z, w)``: the tip straight down, turned about the vertical.
 

@@ -1,4 +1,10 @@
-"""Checks of notebook 05, frame stacking (`labkit.stacking`): the stack of frames, early fusion."""
+"""Checks of notebook 05, ``05_frame_stacking.ipynb``: frame stacking (§3.3.2), stage module :mod:`labkit.stacking`.
+
+The reference functions a student replaces, each with its check:
+
+- :func:`labkit.stacking.stack_frames` (the last n frames, oldest first): :func:`check_stack_frames`
+- :func:`labkit.stacking.early_fusion` (n stacked frames as one image of n·C channels): :func:`check_early_fusion`
+"""
 
 from __future__ import annotations
 
@@ -7,11 +13,12 @@ from typing import Any
 
 import numpy as np
 
-from labkit.course.checks.common import CheckFailed, call_answer, passed
+from labkit.course.checks.common import CheckFailed, call_answer, passed, time_limit
 
 __all__ = ["check_stack_frames", "check_early_fusion"]
 
 
+@time_limit()
 def check_stack_frames(fn: Callable[[Sequence[Any], int], list[Any]]) -> None:
     """Check ``fn(history, n) -> the last n entries, oldest first, the first repeated where fewer exist``.
 
@@ -48,6 +55,7 @@ def check_stack_frames(fn: Callable[[Sequence[Any], int], list[Any]]) -> None:
     return passed("stack_frames", cases)
 
 
+@time_limit()
 def check_early_fusion(fn: Callable[[Any], Any]) -> None:
     """Check ``fn(frames) -> (B, n·C, H, W)`` for stacked frames (B, n, C, H, W).
 
