@@ -43,7 +43,7 @@ import numpy as np
 
 from labkit import catalog, viz
 from labkit.atomic import atomic_write
-from labkit.catalog import InstructionError, format_instruction, parse_instruction
+from labkit.catalog import Instruction, InstructionError, format_instruction, parse_instruction
 from labkit.env import MAX_DISTRACTORS, PutInEnv
 from labkit.evaluation import Rollout
 from labkit.evaluation import rollout as roll_out
@@ -353,6 +353,30 @@ def _policy_name(policy: Any) -> str:
     return getattr(config, "name", None) or type(policy).__name__
 
 
+def _as_policy(policy: Any) -> Any:
+    """``policy`` itself, or the checkpoint it names loaded; a clear error for anything that cannot act."""
+    if isinstance(policy, (str, Path)):
+        from labkit.policy import load_policy
+
+        policy = load_policy(policy)
+    if policy is not None and not callable(getattr(policy, "act", None)):
+        raise TypeError(f"policy must have act(history, instruction) -> action (a labkit Policy) or be a "
+                        f"checkpoint path, got {type(policy).__name__}")
+    return policy
+
+
+def _check_choices(policy: Any, actor: str | None, n_distractors: int, seed: int) -> tuple[list[str], str]:
+    """The actors a panel offers and the one it starts with; a clear error for a bad actor, count or seed."""
+    actors = [ORACLE] + ([POLICY] if policy is not None else [])
+    actor = actor or (POLICY if policy is not None else ORACLE)
+    if actor not in actors:
+        raise ValueError(f"actor must be one of {actors} (a policy acts only when one is given), got {actor!r}")
+    for name, value, top in (("n_distractors", n_distractors, MAX_DISTRACTORS), ("seed", seed, MAX_SEED)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 0 <= value <= top:
+            raise ValueError(f"{name} must be an integer from 0 to {top}, got {value!r}")
+    return actors, actor
+
+
 class InstructionPanel(widgets.VBox):
     """Type an instruction (or pick it from dropdowns), press Run, watch the rollout.
 
@@ -373,20 +397,8 @@ class InstructionPanel(widgets.VBox):
 
     def __init__(self, policy: Any = None, *, instruction: str = DEFAULT_INSTRUCTION, n_distractors: int = 1,
                  seed: int = 0, image_size: tuple[int, int] = (128, 256), actor: str | None = None) -> None:
-        if isinstance(policy, (str, Path)):
-            from labkit.policy import load_policy
-
-            policy = load_policy(policy)
-        if policy is not None and not callable(getattr(policy, "act", None)):
-            raise TypeError(f"policy must have act(history, instruction) -> action (a labkit Policy) or be a "
-                            f"checkpoint path, got {type(policy).__name__}")
-        actors = [ORACLE] + ([POLICY] if policy is not None else [])
-        actor = actor or (POLICY if policy is not None else ORACLE)
-        if actor not in actors:
-            raise ValueError(f"actor must be one of {actors} (a policy acts only when one is given), got {actor!r}")
-        for name, value, top in (("n_distractors", n_distractors, MAX_DISTRACTORS), ("seed", seed, MAX_SEED)):
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 0 <= value <= top:
-                raise ValueError(f"{name} must be an integer from 0 to {top}, got {value!r}")
+        policy = _as_policy(policy)
+        actors, actor = _check_choices(policy, actor, n_distractors, seed)
         parsed = parse_instruction(instruction)
         self.policy = policy
         self.image_size = tuple(image_size)
@@ -394,7 +406,14 @@ class InstructionPanel(widgets.VBox):
         self.last_rollout: Rollout | None = None
         self.replay: RolloutReplay | None = None
         self._syncing = False
+        self._build_controls(parsed, n_distractors, seed, actors, actor)
+        super().__init__([self._controls_layout()])
+        self.add_class("labkit-panel")
+        self._wire_observers()
 
+    def _build_controls(self, parsed: Instruction, n_distractors: int, seed: int, actors: list[str],
+                        actor: str) -> None:
+        """The panel's widgets, as attributes: the instruction, its dropdowns, the settings, Run and the readouts."""
         self.text = widgets.Text(value=parsed.text, description="instruction", continuous_update=False,
                                  placeholder=catalog.TEMPLATE, layout=widgets.Layout(width="34em"))
         self.text.add_class("labkit-instruction")
@@ -410,7 +429,7 @@ class InstructionPanel(widgets.VBox):
                                                   description="distractors", layout=widgets.Layout(width="11em"))
         self.seed = widgets.BoundedIntText(value=seed, min=0, max=MAX_SEED, description="seed",
                                            layout=widgets.Layout(width="13em"))
-        labels = {ORACLE: "the oracle", POLICY: f"policy ({_policy_name(policy)})"}
+        labels = {ORACLE: "the oracle", POLICY: f"policy ({_policy_name(self.policy)})"}
         self.actor = widgets.Dropdown(options=[(labels[a], a) for a in actors], value=actor,
                                       description="who acts", layout=widgets.Layout(width="18em"))
         self.run_button = widgets.Button(description="Run", button_style="primary", icon="play")
@@ -419,6 +438,9 @@ class InstructionPanel(widgets.VBox):
         self.status = widgets.HTML("press Run to roll one episode out")
         self.message = widgets.HTML()
         self.message.add_class("labkit-message")
+
+    def _controls_layout(self) -> widgets.VBox:
+        """The controls in rows: the text, the dropdowns, the settings and Run, the progress, the message."""
         controls = widgets.VBox([
             self.text,
             widgets.HBox([self.object_color, self.object_shape, self.container_color, self.container_shape]),
@@ -427,9 +449,10 @@ class InstructionPanel(widgets.VBox):
             self.message,
         ])
         controls.add_class("labkit-controls")
-        super().__init__([controls])
-        self.add_class("labkit-panel")
+        return controls
 
+    def _wire_observers(self) -> None:
+        """The text and the dropdowns keep each other in step; Run runs."""
         self.text.observe(lambda change: self._text_changed(), names="value")
         for dropdown in (self.object_color, self.object_shape, self.container_color, self.container_shape):
             dropdown.observe(lambda change: self._dropdown_changed(), names="value")
