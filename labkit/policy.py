@@ -1,4 +1,8 @@
-"""The policy network π_θ(a | o, y) and its loss (§3.3, Figure 2, equations 1–3).
+"""Stage 6: the policy network π_θ(a | o, y) that joins stages 4–6, and its loss (§3.3, Figure 2, equations 1–3).
+
+A module of notebook 06 (``06_language_conditioning``), with :mod:`labkit.training` and
+:mod:`labkit.evaluation`. Notebook 04's exercises :func:`normalize_pos` and :func:`bc_loss`
+(equations 1–3) live here too.
 
 Both camera views go through one ResNet-18 trained from scratch, its first
 convolution widened to the stacked input channels n·(3+D). The two image
@@ -32,6 +36,14 @@ from labkit.stacking import DEFAULT_FRAMES, early_fusion
 
 CHECKPOINT_FORMAT = 1
 VIEWS = ("top", "front")
+#: Features the ResNet-18 trunk gives per view (its last block's channels, average-pooled).
+RESNET18_FEATURES = 512
+#: Numbers of the end-effector state: the suction cup empty or holding, one-hot.
+EE_STATE_SIZE = 2
+#: Numbers of a keypoint: (u, v) in the image, each in [-1, 1].
+KEYPOINT_COORDS = 2
+#: Numbers the MLP predicts: pos (3), rot (4), release (1).
+ACTION_SIZE = 8
 
 
 @dataclass(frozen=True)
@@ -260,6 +272,40 @@ def keypoint_terms(keypoints: torch.Tensor, ee_state: torch.Tensor, offsets: boo
     return torch.cat([terms, ee_state], dim=1) if offsets else terms
 
 
+def keypoint_terms_size(keypoint_numbers: int, offsets: bool = False) -> int:
+    """How many numbers :func:`keypoint_terms` gives for ``keypoint_numbers`` keypoint coordinates."""
+    return 2 * keypoint_numbers * EE_STATE_SIZE + (EE_STATE_SIZE if offsets else 0)  # (q, q²) per cup state
+
+
+class KeypointHead(nn.Module):
+    """The language keypoints of every view and the linear map from them to a position.
+
+    ``keypoints`` (:class:`LanguageKeypoints`) finds K keypoints per view; their (u, v) go to the
+    policy's MLP (:attr:`out_features` of them) and, through :func:`keypoint_terms`, to ``pos``, a
+    linear map to the action's position (with ``offsets``, the only source of its x, y).
+    """
+
+    def __init__(self, scores: nn.Module, views: int, offsets: bool) -> None:
+        super().__init__()
+        self.keypoints = LanguageKeypoints(scores)
+        self.views, self.offsets = views, offsets
+        self.pos = nn.Linear(keypoint_terms_size(self.out_features, offsets), 3)
+
+    @property
+    def out_features(self) -> int:
+        """Numbers the keypoints add to the MLP's input: (u, v) of K keypoints in each view."""
+        return KEYPOINT_COORDS * self.keypoints.queries * self.views
+
+    def forward(self, view_masks: list[torch.Tensor], language: torch.Tensor,
+                ee_state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Masks (B, n, h, w) of each view, (B, L) instruction vectors, (B, 2) ee_state →
+        the keypoints (B, out_features) and the position they give (B, 3), in full precision."""
+        points = torch.cat([self.keypoints(masks, language) for masks in view_masks], dim=1)  # (B, 2·K·views)
+        with torch.autocast(points.device.type, enabled=False):  # positions want full precision
+            terms = keypoint_terms(points.float(), ee_state.float(), offsets=self.offsets)
+            return points, self.pos(terms)  # (B, 2·K·views), (B, 3)
+
+
 class Policy(nn.Module):
     """π_θ: stacked views + instruction vector + ee_state → (pos, rot, release)."""
 
@@ -272,7 +318,7 @@ class Policy(nn.Module):
         trunk.conv1 = nn.Conv2d(config.in_channels, 64, kernel_size=7, stride=2, padding=3, bias=False)
         trunk.fc = nn.Identity()
         self.trunk = trunk
-        self.keypoints = None
+        self.keypoint_head = None
         if config.keypoint_xy and not config.keypoints:
             raise ValueError("keypoint_xy reads x, y from the language keypoints: it needs keypoints > 0")
         if config.keypoints:
@@ -285,16 +331,25 @@ class Policy(nn.Module):
                 scores = LinearItemScores(config.language_dim, NUM_SEMANTIC_IDS, config.keypoints)
             else:
                 raise ValueError(f"unknown keypoint_scoring {config.keypoint_scoring!r}; valid: names, linear")
-            self.keypoints = LanguageKeypoints(scores)
-            # a linear map from the keypoints to the position (with keypoint_xy, the only source of x, y)
-            terms = 2 * 2 * 2 * len(VIEWS) * config.keypoints + (2 if config.keypoint_xy else 0)
-            self.keypoint_pos = nn.Linear(terms, 3)
-        features = 512 * len(VIEWS) + config.language_dim + 2 + 2 * len(VIEWS) * config.keypoints
+            # with keypoint_xy, the keypoints' linear map is the only source of the position's x, y
+            self.keypoint_head = KeypointHead(scores, len(VIEWS), offsets=config.keypoint_xy)
+        features = (RESNET18_FEATURES * len(VIEWS) + config.language_dim + EE_STATE_SIZE
+                    + (self.keypoint_head.out_features if self.keypoint_head is not None else 0))
         self.head = nn.Sequential(
             nn.Linear(features, config.hidden), nn.ReLU(),
             nn.Linear(config.hidden, config.hidden), nn.ReLU(),
-            nn.Linear(config.hidden, 8),
+            nn.Linear(config.hidden, ACTION_SIZE),
         )
+
+    @property
+    def keypoints(self) -> LanguageKeypoints | None:
+        """The language keypoints (``keypoint_head.keypoints``), None for the paper's network."""
+        return self.keypoint_head.keypoints if self.keypoint_head is not None else None
+
+    @property
+    def keypoint_pos(self) -> nn.Linear | None:
+        """The linear map from keypoints to position (``keypoint_head.pos``), None for the paper's network."""
+        return self.keypoint_head.pos if self.keypoint_head is not None else None
 
     @classmethod
     def from_config(cls, name: str | PolicyConfig, **overrides: Any) -> "Policy":
@@ -323,26 +378,28 @@ class Policy(nn.Module):
         return early_fusion(image), (masks.reshape(b, n, *size) if masks is not None else None)
 
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Predict pos (workspace units), rot (raw quaternion) and release from a batch."""
-        views = [self._view(batch[f"rgb_{v}"], batch.get(f"seg_{v}")) for v in VIEWS]
+        """Predict pos (workspace units), rot (raw quaternion) and release from a batch.
+
+        ``batch``: ``rgb_<view>`` (B, n, H, W, 3) uint8, ``seg_<view>`` (B, n, H, W) ids (with an
+        embedding), ``language`` (B, L), ``ee_state`` (B, 2). Returns ``pos`` (B, 3), ``rot`` (B, 4)
+        and ``release`` (B,).
+        """
+        views = [self._view(batch[f"rgb_{v}"], batch.get(f"seg_{v}")) for v in VIEWS]  # (B, n·C, h, w), masks
         b = views[0][0].shape[0]
-        features = self.trunk(torch.cat([image for image, _ in views], dim=0))  # one trunk, both views in one pass
-        language = batch["language"].to(features)
-        parts = [features[:b], features[b:], language, batch["ee_state"].to(features)]
+        features = self.trunk(torch.cat([image for image, _ in views], dim=0))  # (2B, 512): both views in one pass
+        language = batch["language"].to(features)  # (B, L)
+        parts = [features[:b], features[b:], language, batch["ee_state"].to(features)]  # (B, 512), (B, 512), (B, L), (B, 2)
         from_keypoints = None
-        if self.keypoints is not None:
-            points = torch.cat([self.keypoints(masks, language) for _, masks in views], dim=1)
-            parts.append(points.to(features))
-            with torch.autocast(points.device.type, enabled=False):  # positions want full precision
-                terms = keypoint_terms(points.float(), batch["ee_state"].float(), offsets=self.config.keypoint_xy)
-                from_keypoints = self.keypoint_pos(terms)
-        out = self.head(torch.cat(parts, dim=1))
-        pos = out[:, :3].float()
+        if self.keypoint_head is not None:
+            points, from_keypoints = self.keypoint_head([masks for _, masks in views], language, batch["ee_state"])
+            parts.append(points.to(features))  # (B, 2·K·views)
+        out = self.head(torch.cat(parts, dim=1))  # (B, 8)
+        pos = out[:, :3].float()  # (B, 3)
         if from_keypoints is not None:
             if self.config.keypoint_xy:  # where on the table: the keypoints alone; how high: both
-                pos = pos * torch.tensor([0.0, 0.0, 1.0], device=pos.device)
-            pos = pos + from_keypoints
-        return {"pos": pos, "rot": out[:, 3:7], "release": out[:, 7]}
+                pos = torch.cat([torch.zeros_like(pos[:, :2]), pos[:, 2:]], dim=1)
+            pos = pos + from_keypoints  # (B, 3)
+        return {"pos": pos, "rot": out[:, 3:7], "release": out[:, 7]}  # (B, 3), (B, 4), (B,)
 
     # ------------------------------------------------------------------ acting
 
@@ -422,9 +479,23 @@ class Policy(nn.Module):
         return path
 
 
-#: Parameters that moved since labkit 0.3.0 (its checkpoints still load): old name → new name.
-_RENAMED = {"keypoints.query.weight": "keypoints.scores.query.weight",
-            "keypoints.query.bias": "keypoints.scores.query.bias"}
+#: Parameters that moved (older checkpoints still load): old name → new name. labkit 0.3.0 kept a
+#: keypoint query in ``keypoints.query``; labkit 0.4.0 until issue 17 kept the keypoints and their
+#: linear map beside the trunk (``keypoints.…``, ``keypoint_pos.…``), now parts of ``keypoint_head``.
+_RENAMED = {"keypoints.query.weight": "keypoint_head.keypoints.scores.query.weight",
+            "keypoints.query.bias": "keypoint_head.keypoints.scores.query.bias"}
+#: Prefixes that moved, for every parameter under them: old prefix → new prefix.
+_RENAMED_PREFIXES = {"keypoints.": "keypoint_head.keypoints.", "keypoint_pos.": "keypoint_head.pos."}
+
+
+def current_name(key: str) -> str:
+    """A state-dict key of any labkit checkpoint → its name in this labkit's :class:`Policy`."""
+    if key in _RENAMED:
+        return _RENAMED[key]
+    for old, new in _RENAMED_PREFIXES.items():
+        if key.startswith(old):
+            return new + key[len(old):]
+    return key
 
 
 class CheckpointError(ValueError):
@@ -457,7 +528,7 @@ def load_policy(path: str | Path, config: str | PolicyConfig | None = None) -> P
         if (isinstance(config, str) and saved.name != config) or (isinstance(config, PolicyConfig) and saved != wanted):
             raise CheckpointError(f"{path} holds a {saved.name!r} policy ({saved}), not the requested {wanted}")
     policy = Policy(saved)
-    state = {_RENAMED.get(k, k): v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
+    state = {current_name(k): v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
     try:
         policy.load_state_dict(state)
     except RuntimeError as error:

@@ -1,5 +1,7 @@
 """Stages 4–6 piece by piece: embeddings, stacking, the frozen language model, the policy and its loss."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -267,11 +269,42 @@ def test_a_labkit_0_3_checkpoint_still_loads(tmp_path):
     old = Policy.from_config("ours", keypoint_scoring="linear", image_size=(16, 32), observation_size=(16, 32))
     path = old.save(tmp_path / "old.pt")
     payload = torch.load(path, weights_only=True)
-    payload["state_dict"] = {k.replace("keypoints.scores.query", "keypoints.query"): v
+    payload["state_dict"] = {k.replace("keypoint_head.keypoints.scores.query", "keypoints.query")
+                             .replace("keypoint_head.pos.", "keypoint_pos."): v  # labkit 0.3.0's names
                              for k, v in payload["state_dict"].items()}
     torch.save(payload, path)
     loaded = load_policy(path)
     assert torch.equal(loaded.keypoints.scores.query.weight, old.keypoints.scores.query.weight)
+
+
+def test_the_shipped_checkpoint_loads_bit_for_bit():
+    """data/checkpoints/ours.pt predates KeypointHead (keypoints.*, keypoint_pos.*): every tensor lands unchanged."""
+    from labkit.policy import current_name
+
+    path = Path(__file__).resolve().parents[1] / "data" / "checkpoints" / "ours.pt"
+    stored = torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
+    assert any(k.startswith("keypoint_pos.") for k in stored) and any(k.startswith("keypoints.scores.") for k in stored)
+    state = load_policy(path).state_dict()
+    assert sorted(current_name(k) for k in stored) == sorted(state)
+    for key, value in stored.items():
+        assert torch.equal(state[current_name(key)], value.float() if value.is_floating_point() else value), key
+
+
+def test_keypoint_head_sizes():
+    """The MLP's input and the keypoints' linear map, from the named sizes (2 views, K keypoints)."""
+    from labkit.policy import EE_STATE_SIZE, RESNET18_FEATURES, VIEWS, KeypointHead
+
+    policy = Policy.from_config("ours", image_size=(16, 32), observation_size=(16, 32))
+    head = policy.keypoint_head
+    assert isinstance(head, KeypointHead) and policy.keypoints is head.keypoints and policy.keypoint_pos is head.pos
+    k = policy.config.keypoints
+    assert head.out_features == 2 * k * len(VIEWS)
+    assert head.pos.in_features == 2 * 2 * 2 * len(VIEWS) * k + 2  # keypoint_xy: the cup state's offsets too
+    assert policy.head[0].in_features == (RESNET18_FEATURES * len(VIEWS) + policy.config.language_dim
+                                          + EE_STATE_SIZE + head.out_features)
+    paper = Policy.from_config("paper", image_size=(16, 32), observation_size=(16, 32))
+    assert paper.keypoint_head is None and paper.keypoints is None and paper.keypoint_pos is None
+    assert paper.head[0].in_features == RESNET18_FEATURES * len(VIEWS) + paper.config.language_dim + EE_STATE_SIZE
 
 
 def test_keypoints_need_the_embedding():
