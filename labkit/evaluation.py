@@ -1,4 +1,7 @@
-"""Online evaluation: let a policy act in the simulator and count successes (§5.3).
+"""Stage 6: online evaluation, a policy acting in the simulator and its successes counted (§5.3).
+
+A module of notebook 06 (``06_language_conditioning``), with :mod:`labkit.policy` and
+:mod:`labkit.training`; notebook 07's exercise :func:`success_interval` lives here too.
 
 Validation loss is a poor guide for multimodal actions, so a policy is judged
 the way the paper judges it: by rolling it out for whole episodes and recording

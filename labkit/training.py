@@ -1,4 +1,7 @@
-"""Behavioural cloning (§3.3.4, §5.2): fit the policy to the oracle's actions, judge it by rollouts.
+"""Stage 6: behavioural cloning (§3.3.4, §5.2): fit the policy to the oracle's actions, judge it by rollouts.
+
+A module of notebook 06 (``06_language_conditioning``), with :mod:`labkit.policy` and
+:mod:`labkit.evaluation`; notebooks 04–06 train their policies with its ``notebook`` recipe.
 
 The paper's recipe: Adam, learning rate 5e-4 decayed to 1e-5 by cosine
 annealing, mini-batches of 20, 450 epochs at 128×256 on a GPU, evaluation by 40
