@@ -1,4 +1,7 @@
-"""Behavioural cloning (§3.3.4, §5.2): fit the policy to the oracle's actions, judge it by rollouts.
+"""Stage 6: behavioural cloning (§3.3.4, §5.2): fit the policy to the oracle's actions, judge it by rollouts.
+
+A module of notebook 06 (``06_language_conditioning``), with :mod:`labkit.policy` and
+:mod:`labkit.evaluation`; notebooks 04–06 train their policies with its ``notebook`` recipe.
 
 The paper's recipe: Adam, learning rate 5e-4 decayed to 1e-5 by cosine
 annealing, mini-batches of 20, 450 epochs at 128×256 on a GPU, evaluation by 40
@@ -331,3 +334,16 @@ def _resume(last: Path, settings: dict[str, Any], policy: Policy, optimizer, sch
         optimizer.load_state_dict(extra["optimizer"])
         schedule.load_state_dict(extra["schedule"])
     return int(extra["epoch"]), list(extra["history"]), extra["best"]
+
+
+def resolve_schedule(recipe: str | Recipe = DEFAULT_RECIPE, epochs: int | None = None,
+                     eval_every: int | None = None) -> tuple[Recipe, int, int]:
+    """``(recipe, epochs, eval_every)`` as :func:`train` runs them: the recipe's own for what is not given.
+
+    For callers that must know a run's schedule before training, e.g. to name its folder
+    (:func:`labkit.course.cache.cached_train`).
+    """
+    recipe = get_recipe(recipe)
+    epochs = recipe.epochs if epochs is None else int(epochs)
+    eval_every = recipe.eval_every if eval_every is None else int(eval_every)
+    return recipe, epochs, eval_every
