@@ -235,9 +235,10 @@ class CollectionSummary:
     workers: int
     complete: bool
     new_failed: int = 0
-    worker_peak_rss_mib: list[float] = field(default_factory=list)
+    worker_peak_rss_mib: list[float] = field(default_factory=list)  # of the workers that rolled an attempt out
     failures: dict[int, str] = field(default_factory=dict)
     shard: tuple[int, int] = (0, 1)
+    worker_processes: int = 0  # processes started (0: in this process); a fast run may leave one idle
 
     @property
     def demos_per_s(self) -> float:
@@ -279,8 +280,11 @@ class _WorkerContext(multiprocessing.context.SpawnContext):
 
 
 def _attempt_results(todo: Iterator[int], env_kwargs: dict[str, Any], folder: Path, seed: int,
-                     workers: int, rss: dict[int, float]) -> Iterator[tuple[int, str | None]]:
-    """Results of the attempts ``todo`` yields, **in that order**, from ``workers`` processes."""
+                     workers: int, rss: dict[int, float], started: set[int] | None = None) -> Iterator[tuple[int, str | None]]:
+    """Results of the attempts ``todo`` yields, **in that order**, from ``workers`` processes.
+
+    ``rss`` gets each process's peak memory as it reports, ``started`` the ids of the processes started.
+    """
     if workers == 1:
         ep.init_worker(env_kwargs, str(folder), seed)
         try:
@@ -314,6 +318,8 @@ def _attempt_results(todo: Iterator[int], env_kwargs: dict[str, Any], folder: Pa
         _stop(pool, context.processes)
         raise WorkersDiedError(_died_message(context.processes, done)) from None
     finally:
+        if started is not None:
+            started.update(process.pid for process in context.processes if process.pid is not None)
         _stop(pool, context.processes)  # attempts past the N-th success are not waited for
 
 
@@ -396,6 +402,7 @@ def collect(path: str | Path, n: int, seed: int = 0, workers: int = 1, n_distrac
     Prints one stable summary line to stdout and the progress bar and timing to stderr, and
     returns the figures.
     """
+    # stays whole (about 45 lines under this docstring): the walk over attempts and the summary share its state
     _refuse_in_a_starting_process()
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ValueError(f"n (episodes to keep) must be a positive integer, got {n!r}")
@@ -415,7 +422,9 @@ def collect(path: str | Path, n: int, seed: int = 0, workers: int = 1, n_distrac
     next_attempt = index
     bar = progress(total=share, desc="collecting demos" if count == 1 else f"collecting shard {index}/{count}",
                    unit="demo")
-    decisions = _decisions(folder, settings, int(seed), int(workers), (index, count), kept, failed, rss, max_attempts)
+    started: set[int] = set()
+    decisions = _decisions(folder, settings, int(seed), int(workers), (index, count), kept, failed, rss, started,
+                           max_attempts)
     try:
         for attempt, reason, new in decisions:
             next_attempt = attempt + count
@@ -440,6 +449,7 @@ def collect(path: str | Path, n: int, seed: int = 0, workers: int = 1, n_distrac
         attempts=next_attempt, new_attempts=new_attempts, new_failed=new_failed, seconds=time.perf_counter() - start,
         workers=int(workers), complete=complete, worker_peak_rss_mib=sorted(rss.values()),
         failures={k: v for k, v in sorted(failed.items()) if k < next_attempt}, shard=(index, count),
+        worker_processes=len(started),
     )
     print(summary.line())
     note(summary.timing_line())
@@ -479,7 +489,7 @@ def _open_folder(folder: Path, settings: dict[str, Any], n: int, shard: tuple[in
 
 
 def _decisions(folder: Path, settings: dict[str, Any], seed: int, workers: int, shard: tuple[int, int],
-               kept: set[int], failed: dict[int, str], rss: dict[int, float],
+               kept: set[int], failed: dict[int, str], rss: dict[int, float], started: set[int],
                max_attempts: int | None) -> Iterator[tuple[int, str | None, bool]]:
     """This shard's attempts in order, each decided: (attempt, why it failed or None, whether it ran now).
 
@@ -508,7 +518,7 @@ def _decisions(folder: Path, settings: dict[str, Any], seed: int, workers: int, 
                 if max_attempts is not None and new >= max_attempts:
                     return
                 if results is None:
-                    results = _attempt_results(todo(), _env_kwargs(settings), folder, seed, workers, rss)
+                    results = _attempt_results(todo(), _env_kwargs(settings), folder, seed, workers, rss, started)
                 k, reason = next(results)
                 assert k == attempt, (k, attempt)  # results come back in attempt order
                 new += 1

@@ -480,7 +480,7 @@ class Policy(nn.Module):
 
 
 #: Parameters that moved (older checkpoints still load): old name → new name. labkit 0.3.0 kept a
-#: keypoint query in ``keypoints.query``; labkit 0.4.0 until issue 17 kept the keypoints and their
+#: keypoint query in ``keypoints.query``; labkit 0.4.0 kept the keypoints and their
 #: linear map beside the trunk (``keypoints.…``, ``keypoint_pos.…``), now parts of ``keypoint_head``.
 _RENAMED = {"keypoints.query.weight": "keypoint_head.keypoints.scores.query.weight",
             "keypoints.query.bias": "keypoint_head.keypoints.scores.query.bias"}

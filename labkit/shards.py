@@ -34,20 +34,8 @@ from labkit.episodes import episode_path
 __all__ = ["merge_shards"]
 
 
-def merge_shards(shard_folders: list[str | Path], out: str | Path) -> Path:
-    """Join the folders of shards 0..N-1 of one collection into the dataset folder ``out``.
-
-    ``out`` must be new or empty; it gets the first n successes of the shards' union (episode
-    files copied byte for byte), their failed attempts before the cut, and a ``meta.json`` with the
-    shards' settings: the folder an unsharded ``collect`` with the same settings and seed writes.
-
-    Raises:
-        ValueError: not the N shards of one collection (missing, repeated or of other counts), or
-            a shard that stopped before the cut (the message names it and the ``--n`` to resume with).
-        SettingsMismatchError: shards collected with different settings.
-        FileExistsError: ``out`` holds files.
-    """
-    folders = [Path(f) for f in shard_folders]
+def _one_collection(folders: list[Path]) -> tuple[dict[Path, dict], dict[int, Path], int]:
+    """The shards' metas, their folders by shard index, and N; refused unless they are shards 0..N-1 of one collection."""
     metas = {folder: read_meta(folder) for folder in folders}
     shards = {folder: tuple(meta.get("shard", (0, 1))) for folder, meta in metas.items()}
     counts = {count for _, count in shards.values()}
@@ -63,6 +51,24 @@ def merge_shards(shard_folders: list[str | Path], out: str | Path) -> Path:
         if diffs or meta["n"] != first["n"]:
             raise SettingsMismatchError(f"{folder} was collected with other settings than {folders[0]}:\n  "
                                         + "\n  ".join(diffs or [f"n: {first['n']} vs {meta['n']}"]))
+    return metas, by_index, count
+
+
+def merge_shards(shard_folders: list[str | Path], out: str | Path) -> Path:
+    """Join the folders of shards 0..N-1 of one collection into the dataset folder ``out``.
+
+    ``out`` must be new or empty; it gets the first n successes of the shards' union (episode
+    files copied byte for byte), their failed attempts before the cut, and a ``meta.json`` with the
+    shards' settings: the folder an unsharded ``collect`` with the same settings and seed writes.
+
+    Raises:
+        ValueError: not the N shards of one collection (missing, repeated or of other counts), or
+            a shard that stopped before the cut (the message names it and the ``--n`` to resume with).
+        SettingsMismatchError: shards collected with different settings.
+        FileExistsError: ``out`` holds files.
+    """
+    metas, by_index, count = _one_collection([Path(f) for f in shard_folders])
+    first = metas[by_index[0]]
     n, seed = int(first["n"]), int(first["settings"]["seed"])
 
     kept = {index: _kept_on_disk(folder) for index, folder in by_index.items()}

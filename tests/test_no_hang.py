@@ -27,7 +27,7 @@ UNGUARDED = textwrap.dedent(f"""
     import labkit
     print({TOP_LEVEL!r}, flush=True)
     ds = labkit.collect_demos("demos", 2, workers=2, image_size=(16, 32))
-    print("kept attempts", ds.attempts.tolist(), "workers", len(ds.summary.worker_peak_rss_mib))
+    print("kept attempts", ds.attempts.tolist(), "workers", ds.summary.worker_processes)
 """)
 
 
@@ -81,7 +81,7 @@ def test_a_finished_collection_leaves_no_worker_running(tmp_path):
     from labkit.demos import collect_demos
 
     ds = collect_demos(tmp_path / "d", 2, workers=2, image_size=(16, 32))
-    assert ds.attempts.tolist() == [0, 1] and len(ds.summary.worker_peak_rss_mib) == 2
+    assert ds.attempts.tolist() == [0, 1] and ds.summary.worker_processes == 2 and ds.summary.worker_peak_rss_mib
     assert multiprocessing.active_children() == []
     assert not [t for t in threading.enumerate() if "ExecutorManager" in type(t).__name__]
 

@@ -277,17 +277,24 @@ def test_a_labkit_0_3_checkpoint_still_loads(tmp_path):
     assert torch.equal(loaded.keypoints.scores.query.weight, old.keypoints.scores.query.weight)
 
 
-def test_the_shipped_checkpoint_loads_bit_for_bit():
-    """data/checkpoints/ours.pt predates KeypointHead (keypoints.*, keypoint_pos.*): every tensor lands unchanged."""
+def test_the_shipped_checkpoint_loads_bit_for_bit(tmp_path):
+    """data/checkpoints/ours.pt loads with every tensor unchanged, and so does the same checkpoint written
+    with labkit 0.4's names, from before KeypointHead (keypoints.*, keypoint_pos.*)."""
     from labkit.policy import current_name
 
     path = Path(__file__).resolve().parents[1] / "data" / "checkpoints" / "ours.pt"
-    stored = torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
-    assert any(k.startswith("keypoint_pos.") for k in stored) and any(k.startswith("keypoints.scores.") for k in stored)
+    payload = torch.load(path, map_location="cpu", weights_only=True)
+    stored = payload["state_dict"]
     state = load_policy(path).state_dict()
     assert sorted(current_name(k) for k in stored) == sorted(state)
     for key, value in stored.items():
         assert torch.equal(state[current_name(key)], value.float() if value.is_floating_point() else value), key
+    old_names = {k.replace("keypoint_head.keypoints.", "keypoints.").replace("keypoint_head.pos.", "keypoint_pos."): v
+                 for k, v in stored.items()}
+    assert any(k.startswith("keypoint_pos.") for k in old_names) and any(k.startswith("keypoints.scores.") for k in old_names)
+    torch.save({**payload, "state_dict": old_names}, tmp_path / "labkit_0_4.pt")
+    old_state = load_policy(tmp_path / "labkit_0_4.pt").state_dict()
+    assert sorted(old_state) == sorted(state) and all(torch.equal(old_state[k], state[k]) for k in state)
 
 
 def test_keypoint_head_sizes():
