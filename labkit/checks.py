@@ -7,7 +7,7 @@ module objects as under ``labkit.course.checks``, so ``checks.CheckFailed`` is o
 import importlib
 import sys
 
-_MODULES = ("common", "env", "oracle", "demos", "embedding", "stacking", "language", "experiment")
+_MODULES = ("common", "env", "oracle", "demos", "embedding", "stacking", "language", "experiment", "generalization")
 
 for _name in _MODULES:
     sys.modules[f"{__name__}.{_name}"] = importlib.import_module(f"labkit.course.checks.{_name}")

@@ -424,6 +424,32 @@ def test_check_average_success(capsys: pytest.CaptureFixture[str]) -> None:
 # --------------------------------------------------------------------------- time limit (issue 17)
 
 
+# --------------------------------------------------------------------------- 08
+
+
+def test_check_lookalikes(capsys: pytest.CaptureFixture[str]) -> None:
+    from labkit import catalog, tasks
+
+    passes(checks.check_lookalikes, tasks.lookalikes, capsys)
+    fails(checks.check_lookalikes, lambda pick, place: [*tasks.lookalikes(pick, place), pick],
+          "lists a named item itself")
+    fails(checks.check_lookalikes, lambda pick, place: [i for i in tasks.lookalikes(pick, place) if i[0] != pick[0]],
+          "it misses the cyan [\\w -]+, which shares the color of the cyan star")  # forgot the same color
+    fails(checks.check_lookalikes, lambda pick, place: [i for i in catalog.ITEMS[:3]],  # not look-alikes at all
+          "shares neither a color nor a shape")
+
+
+def test_check_wording_of(capsys: pytest.CaptureFixture[str]) -> None:
+    from labkit import tasks
+
+    passes(checks.check_wording_of, tasks.wording_of, capsys)
+    fails(checks.check_wording_of, lambda sentence, i: sentence.replace(i.pick[1], "{pick}").replace(i.place[1], "{place}"),
+          "replace the whole names")  # only the shapes
+    fails(checks.check_wording_of, lambda sentence, i: sentence.replace(" ".join(i.pick), "{place}")
+          .replace(" ".join(i.place), "{pick}"), "in that order")
+    fails(checks.check_wording_of, lambda sentence, i: sentence, "keeps '\\{pick\\}' and '\\{place\\}'")
+
+
 def test_a_check_stops_an_answer_that_loops_forever(monkeypatch: pytest.MonkeyPatch) -> None:
     from labkit.course.checks import common
 

@@ -12,7 +12,7 @@ import pytest
 import labkit
 from labkit import course
 
-CHECK_MODULES = ("common", "env", "oracle", "demos", "embedding", "stacking", "language", "experiment")
+CHECK_MODULES = ("common", "env", "oracle", "demos", "embedding", "stacking", "language", "experiment", "generalization")
 
 
 @pytest.mark.parametrize("old, new", [("labkit.coursekit", "labkit.course.coursekit"),

@@ -94,7 +94,7 @@ def course(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_the_course_has_notebooks() -> None:
-    assert len(COURSE) == 7, [p.name for p in COURSE]
+    assert len(COURSE) == 8, [p.name for p in COURSE]
 
 
 @pytest.mark.parametrize("path", COURSE, ids=lambda p: p.stem)

@@ -14,7 +14,7 @@ on). Every check runs in milliseconds, except :func:`check_algorithm_1`, which r
 small real episodes (about a second).
 
 One module per notebook, named after the stage it checks: notebook 01's checks are in
-``labkit/course/checks/env.py``, notebook 04's in ``labkit/course/checks/embedding.py``; what they share (the
+``labkit/course/checks/env.py``, notebook 04's in ``labkit/course/checks/embedding.py``, notebook 08's in ``generalization.py``; what they share (the
 error, tolerances, wording) is in ``labkit/course/checks/common.py``. Every check is imported here, so
 ``labkit.course.checks.check_...`` is the name a notebook uses (``labkit.checks.check_...``, its alias, too).
 """
@@ -27,6 +27,7 @@ from labkit.course.checks.embedding import check_aligned_input, check_normalize_
 from labkit.course.checks.stacking import check_stack_frames, check_early_fusion
 from labkit.course.checks.language import check_cosine_similarity, check_mean_pool
 from labkit.course.checks.experiment import check_success_interval, check_average_success
+from labkit.course.checks.generalization import check_lookalikes, check_wording_of
 
 __all__ = [
     "CheckFailed",
@@ -47,4 +48,6 @@ __all__ = [
     "check_mean_pool",
     "check_success_interval",
     "check_average_success",
+    "check_lookalikes",
+    "check_wording_of",
 ]

@@ -1,0 +1,90 @@
+"""Checks of notebook 08, ``08_generalization.ipynb``: does the grounding hold up, stage modules :mod:`labkit.tasks`
+and :mod:`labkit.generalization`.
+
+The reference functions a student replaces, each with its check:
+
+- :func:`labkit.tasks.lookalikes` (the items that share a color or a shape with what an instruction names):
+  :func:`check_lookalikes`
+- :func:`labkit.tasks.wording_of` (the wording a sentence was said in, its two items blanked out): :func:`check_wording_of`
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from labkit.catalog import Instruction, Item
+from labkit.course.checks.common import CheckFailed, call_answer, item_text, passed, time_limit
+
+__all__ = ["check_lookalikes", "check_wording_of"]
+
+#: Instructions the checks ask about: one of the template's, two-word shapes, and a pair whose colors repeat.
+_INSTRUCTIONS = (
+    Instruction(("cyan", "star"), ("pink", "pan")),
+    Instruction(("red", "L-shaped block"), ("white", "pallet")),
+    Instruction(("orange", "round"), ("brown", "box")),
+)
+
+
+@time_limit()
+def check_lookalikes(fn: Callable[[Item, Item], list[Item]]) -> None:
+    """Check ``fn(pick, place) -> items``: every catalog item sharing a color or a shape with the object
+    (among the objects) or with the container (among the containers), the two named items left out.
+
+    The reference is :func:`labkit.tasks.lookalikes`.
+    """
+    from labkit import catalog
+    from labkit.tasks import lookalikes
+
+    for instruction in _INSTRUCTIONS:
+        pick, place = instruction.pick, instruction.place
+        on = f"for {item_text(pick)} and {item_text(place)}"
+        got = call_answer("lookalikes", fn, pick, place, on=on)
+        try:
+            got_set = {tuple(item) for item in got}
+        except TypeError:
+            raise CheckFailed(f"lookalikes returned {got!r} {on}; return a list of (color, shape) items") from None
+        want = set(lookalikes(pick, place))
+        if got_set == want:
+            continue
+        if pick in got_set or place in got_set:
+            mistake = "it lists a named item itself; a look-alike is another item"
+        elif got_set - set(catalog.ITEMS):
+            mistake = f"{sorted(got_set - set(catalog.ITEMS))[0]!r} is not a catalog item (see labkit.catalog.ITEMS)"
+        elif extra := sorted(got_set - want):
+            mistake = f"{item_text(extra[0])} shares neither a color nor a shape with the item of its kind"
+        else:
+            missing = sorted(want - got_set)[0]
+            named = place if catalog.is_container(missing) else pick
+            what = "color" if missing[0] == named[0] else "shape"
+            mistake = f"it misses {item_text(missing)}, which shares the {what} of {item_text(named)}"
+        raise CheckFailed(f"lookalikes is wrong {on}: {mistake}.")
+    return passed("lookalikes", len(_INSTRUCTIONS))
+
+
+@time_limit()
+def check_wording_of(fn: Callable[[str, Instruction], str]) -> None:
+    """Check ``fn(sentence, instruction) -> wording``: the sentence with the object's name replaced by
+    ``{pick}`` and the container's by ``{place}``, for every wording of :data:`labkit.tasks.WORDINGS`.
+
+    The reference is :func:`labkit.tasks.wording_of`.
+    """
+    from labkit.tasks import HELD_OUT_WORDINGS, SEEN_WORDINGS, say
+
+    cases = 0
+    for instruction in _INSTRUCTIONS:
+        for wording in (*SEEN_WORDINGS, *HELD_OUT_WORDINGS):
+            sentence = say(instruction, wording)
+            got = call_answer("wording_of", fn, sentence, instruction, on=f"for {sentence!r}")
+            cases += 1
+            if got == wording:
+                continue
+            if not isinstance(got, str):
+                mistake = "return the wording as a string"
+            elif "{pick}" not in got or "{place}" not in got:
+                mistake = "a wording keeps '{pick}' and '{place}' where the two items' names were"
+            elif got.index("{pick}") > got.index("{place}"):
+                mistake = "'{pick}' stands for the object and '{place}' for the container, in that order"
+            else:
+                mistake = "replace the whole names ('" + " ".join(instruction.pick) + "'), and nothing else"
+            raise CheckFailed(f"wording_of returned {got!r} for {sentence!r}: {mistake}.")
+    return passed("wording_of", cases)
