@@ -54,6 +54,7 @@ from labkit.episodes import (
 )
 from labkit.oracle import ACTIONS_PER_EPISODE
 from labkit.progress import note, progress
+from labkit.tasks import TASK_DEFAULTS
 
 __all__ = [
     "FORMAT_VERSION",
@@ -79,9 +80,6 @@ QUEUE_PER_WORKER = 2
 SHRINK_CHUNK = 500
 #: Env keyword arguments a dataset may be collected with (n_distractors is its own argument).
 ENV_SETTINGS = ("image_size", "action_budget", "move_step_budget")
-#: Task settings of the env (:mod:`labkit.tasks`) and their defaults; meta.json records one only when it
-#: differs from its default, so folders collected before these existed resume as they are.
-TASK_SETTINGS = {"distractor_sampler": "random", "wording": "template", "split": "all"}
 
 
 class SettingsMismatchError(ValueError):
@@ -102,10 +100,10 @@ GUARD_FIX = ('put the call under `if __name__ == "__main__":` (each process that
 
 def collection_settings(seed: int, n_distractors: int, env_kwargs: dict[str, Any]) -> dict[str, Any]:
     """Everything that decides what attempt k produces; a resumed run must match all of it."""
-    unknown = set(env_kwargs) - set(ENV_SETTINGS) - set(TASK_SETTINGS)
+    unknown = set(env_kwargs) - set(ENV_SETTINGS) - set(TASK_DEFAULTS)
     if unknown:
         raise TypeError(f"unknown env setting(s) {sorted(unknown)}; valid: n_distractors, "
-                        f"{', '.join((*ENV_SETTINGS, *TASK_SETTINGS))}")
+                        f"{', '.join((*ENV_SETTINGS, *TASK_DEFAULTS))}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     env = PutInEnv(n_distractors=n_distractors, **env_kwargs)  # validates the values
@@ -113,7 +111,8 @@ def collection_settings(seed: int, n_distractors: int, env_kwargs: dict[str, Any
         "format_version": FORMAT_VERSION,
         "seed": int(seed),
         "n_distractors": list(env.n_distractors) if isinstance(env.n_distractors, tuple) else env.n_distractors,
-        **{key: getattr(env, key) for key, default in TASK_SETTINGS.items() if getattr(env, key) != default},
+        # recorded only when not the default, so folders collected before these existed resume as they are
+        **{key: getattr(env, key) for key, default in TASK_DEFAULTS.items() if getattr(env, key) != default},
         "image_size": list(env.image_size),
         "action_budget": env.action_budget,
         "move_step_budget": env.move_step_budget,
@@ -134,9 +133,8 @@ def collection_settings(seed: int, n_distractors: int, env_kwargs: dict[str, Any
 def _env_kwargs(settings: dict[str, Any]) -> dict[str, Any]:
     kwargs = {key: settings[key] for key in ENV_SETTINGS}
     kwargs["image_size"] = tuple(kwargs["image_size"])
-    kwargs.update({key: settings.get(key, default) for key, default in TASK_SETTINGS.items()})
-    count = settings["n_distractors"]
-    return {"n_distractors": tuple(count) if isinstance(count, list) else count, **kwargs}
+    kwargs.update({key: settings.get(key, default) for key, default in TASK_DEFAULTS.items()})
+    return {"n_distractors": settings["n_distractors"], **kwargs}  # the env reads a [low, high] range as it is
 
 
 def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
@@ -513,7 +511,7 @@ def _decisions(folder: Path, settings: dict[str, Any], seed: int, workers: int, 
     try:
         while True:
             if attempt in kept or attempt in failed:
-                yield attempt, failed.get(attempt) if attempt not in kept else None, False
+                yield attempt, None if attempt in kept else failed[attempt], False
             else:
                 if max_attempts is not None and new >= max_attempts:
                     return

@@ -176,7 +176,7 @@ def _row(name: str, dataset, settings: dict[str, Any], run_dir: Path, results: P
         "wall_s": round(sum(h.get("train_s", 0.0) + h.get("eval_s", 0.0) for h in history) + test_s, 1),
         "device": device_name(dev),
         "demo_seed": settings["seed"],
-        "failures": _keep_failures(test["rollouts"], results / "failures", name, policy),
+        "failures": keep_failures(test["rollouts"], results / "failures", name, policy),
     }
     return row, policy
 
@@ -191,7 +191,7 @@ def same_config(stored: dict[str, Any], config) -> bool:
         return False
 
 
-def _keep_failures(rollouts, folder: Path, name: str, policy=None) -> list[str]:
+def keep_failures(rollouts, folder: Path, name: str, policy=None) -> list[str]:
     """Save the first few failed test rollouts (for the failure-case pictures); their file names.
 
     With a keypoint ``policy``, each file gets its :func:`explain_rollout` beside it
@@ -291,7 +291,9 @@ WRONG_MOVE_TOLERANCE_M = 0.02
 
 def lookalikes(item: tuple[str, str], items) -> list[tuple[str, str]]:
     """The items of a scene that share a color or a shape with ``item`` (and are not it)."""
-    return [other for other in items if other != tuple(item) and (other[0] == item[0] or other[1] == item[1])]
+    from labkit.tasks import looks_like
+
+    return [other for other in items if looks_like(other, item)]
 
 
 def first_wrong_move(rollout, n_distractors: int = 1, **task: Any) -> dict[str, Any] | None:

@@ -25,6 +25,8 @@ import torch
 
 from labkit.atomic import write_text
 from labkit.evaluation import evaluate, success_interval
+# a row's kept failures are stored and read as Table 2's are (notebook 08 calls them from here)
+from labkit.experiment import TEST_SEED, keep_failures, load_explanations, load_failures  # noqa: F401
 
 #: Base seed of the rows' held-out test episodes (validation uses VALIDATION_SEED, Table 2 2,000,000+).
 GENERALIZATION_SEED = 3_000_000
@@ -66,12 +68,6 @@ class Row:
                 "wording": self.wording, "split": self.split}
 
 
-def _table2_seed() -> int:
-    from labkit.experiment import TEST_SEED
-
-    return TEST_SEED
-
-
 ROWS: tuple[Row, ...] = (
     Row("one_distractor", "1 random distractor", "robust", 1, target=0.98),
     Row("four_distractors", "4 random distractors", "robust", 4, target=0.90),
@@ -80,7 +76,7 @@ ROWS: tuple[Row, ...] = (
     Row("held_out_wordings", "held-out wordings, 1 distractor", "robust", 1, wording="held-out", target=0.90),
     Row("unseen_pairs", "unseen object × container pairs", "pairs", 1, split="pairs-test", target=0.85),
     Row("unseen_items", "unseen color × shape items", "items", 1, split="items-test"),
-    Row("table2_episodes", "Table 2's 100 test episodes", "robust", 1, seed=_table2_seed(), target=0.96),
+    Row("table2_episodes", "Table 2's 100 test episodes", "robust", 1, seed=TEST_SEED, target=0.96),
 )
 ROW_NAMES = tuple(row.name for row in ROWS)
 
@@ -134,6 +130,7 @@ def run_generalization(data: str | Path = "data", results: str | Path = "data/re
         "format": RESULTS_FORMAT, "kind": "generalization", "recipe": DEFAULT_RECIPE, "trainings": {}, "rows": {},
         "baseline": {}}
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    baseline_policy = None
     for training in dict.fromkeys(row.training for row in chosen):
         schedule = {"epochs": epochs, "eval_every": eval_every, "eval_episodes": eval_episodes}
         policy, record, demo_seeds = _train_run(training, data, Path(runs) / training, n_demos, workers,
@@ -146,10 +143,12 @@ def run_generalization(data: str | Path = "data", results: str | Path = "data/re
                 continue  # tested already, by the same run on the same episodes
             table["rows"][row.name] = _test_row(policy, row, test_episodes, demo_seeds, Path(results), f"gen_{row.name}")
             if baseline is not None and training == "robust":
-                from labkit.policy import load_policy
+                if baseline_policy is None:  # loaded once, for every row it is tested on
+                    from labkit.policy import load_policy
 
+                    baseline_policy = load_policy(baseline)
                 table["baseline"]["checkpoint"] = Path(baseline).name
-                table["baseline"][row.name] = _test_row(load_policy(baseline), row, test_episodes, demo_seeds,
+                table["baseline"][row.name] = _test_row(baseline_policy, row, test_episodes, demo_seeds,
                                                         Path(results), None)
             table["rows"][row.name]["key"] = key
             write_text(out_file, json.dumps(table, indent=1) + "\n")
@@ -191,8 +190,6 @@ def _train_run(training: str, data: str | Path, run_dir: Path, n_demos: int, wor
 
 def _test_row(policy, row: Row, episodes: int, exclude: set[int], results: Path, keep_as: str | None) -> dict[str, Any]:
     """One row: the policy on ``episodes`` held-out episodes of the row's task; its failures kept."""
-    from labkit.experiment import _keep_failures
-
     started = time.perf_counter()
     test = evaluate(policy, episodes=episodes, seed=row.seed, exclude_seeds=exclude, **row.task)
     out = {"label": row.label, "training": row.training, "task": {k: v for k, v in test.items() if k in row.task},
@@ -200,7 +197,7 @@ def _test_row(policy, row: Row, episodes: int, exclude: set[int], results: Path,
            "interval": list(success_interval(test["successes"], test["episodes"])), "target": row.target,
            "test_s": round(time.perf_counter() - started, 1)}
     if keep_as is not None:
-        out["failures"] = _keep_failures(test["rollouts"], results / "failures", keep_as, policy)
+        out["failures"] = keep_failures(test["rollouts"], results / "failures", keep_as, policy)
     return out
 
 
@@ -235,18 +232,3 @@ def format_results(table: dict[str, Any]) -> str:
         target = "—" if r["target"] is None else f"≥ {r['target']:.0%}" + (" ✓" if r["met"] else " ✗")
         lines.append(f"| {r['label']} | {trained} | {_cell(r)} | {_cell(r['baseline'])} | {target} |")
     return "\n".join(lines)
-
-
-def load_failures(table: dict[str, Any], results: str | Path, row: str) -> list:
-    """The failed test rollouts a row kept (files under ``results/failures``)."""
-    from labkit.evaluation import Rollout
-
-    return [Rollout.load(Path(results) / "failures" / name) for name in table["rows"][row].get("failures", [])]
-
-
-def load_explanations(table: dict[str, Any], results: str | Path, row: str) -> list[list[dict[str, Any]]]:
-    """The keypoint explanations stored with a row's kept failures, in :func:`load_failures` order."""
-    from labkit.experiment import explanation_path, load_explanation
-
-    return [load_explanation(explanation_path(Path(results) / "failures" / name))
-            for name in table["rows"][row].get("failures", [])]

@@ -120,12 +120,19 @@ ITEM_FREE_SPLITS = ("items-train",)
 # --------------------------------------------------------------------------- distractors
 
 DISTRACTOR_SAMPLERS = ("random", "lookalike", "mixed")
+#: The task settings of labkit 0.4's episodes; datasets and runs record only the others.
+TASK_DEFAULTS: dict[str, str] = {"distractor_sampler": "random", "wording": "template", "split": "all"}
+
+
+def looks_like(item: Item, named: Item) -> bool:
+    """Whether ``item`` is a look-alike of ``named``: another item with its color or its shape."""
+    return item != tuple(named) and (item[0] == named[0] or item[1] == named[1])
 
 
 def lookalikes(pick: Item, place: Item) -> list[Item]:
     """Items that share a color or a shape with the object (other objects) or the container (other containers)."""
     return [item for item in catalog.ITEMS if item not in (pick, place)
-            and any(item[0] == named[0] or item[1] == named[1] for named in (pick, place))]
+            and (looks_like(item, pick) or looks_like(item, place))]
 
 
 def distractor_count(n_distractors: int | tuple[int, int], rng: np.random.Generator) -> int:

@@ -36,6 +36,7 @@ from labkit.distributed import Group
 from labkit.evaluation import VALIDATION_SEED, evaluate
 from labkit.policy import CheckpointError, Policy, PolicyConfig, bc_loss, get_config, load_policy, normalize_pos
 from labkit.progress import progress
+from labkit.tasks import TASK_DEFAULTS
 
 
 @dataclass(frozen=True)
@@ -278,10 +279,6 @@ def _train_epoch(model, optimizer, schedule, ds, language: torch.Tensor, recipe:
             "train_s": round(time.perf_counter() - started, 2)}
 
 
-#: The task settings of labkit 0.4's episodes (:mod:`labkit.tasks`); a run records others only.
-TASK_DEFAULTS = {"distractor_sampler": "random", "wording": "template", "split": "all"}
-
-
 def data_task(ds, n_distractors: int | tuple[int, int] | None = None) -> dict[str, Any]:
     """What a dataset's episodes asked (its meta.json): distractors, sampler, wording, split.
 
@@ -289,7 +286,7 @@ def data_task(ds, n_distractors: int | tuple[int, int] | None = None) -> dict[st
     """
     stored = ds.meta.get("settings") or {}
     count = stored.get("n_distractors", 1) if n_distractors is None else n_distractors
-    return {"n_distractors": tuple(count) if isinstance(count, list) else count,
+    return {"n_distractors": count,  # a count, or a [low, high] range (the env reads either)
             **{key: stored.get(key, default) for key, default in TASK_DEFAULTS.items()}}
 
 
