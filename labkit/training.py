@@ -163,7 +163,7 @@ def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_e
     Validation rollouts ask what the data's episodes asked (:func:`data_task`); ``n_distractors``
     overrides their distractor count.
     """
-    run = _start(config, data, get_recipe(recipe), epochs, eval_every, eval_episodes, seed, device, n_distractors)
+    run = _start(config, data, *resolve_schedule(recipe, epochs, eval_every), eval_episodes, seed, device, n_distractors)
     policy, group, out_dir = run.policy, run.group, Path(out) if out is not None else None
     start_epoch, history, best = 0, [], None
     if out_dir is not None and (out_dir / "last.pt").exists():
@@ -211,11 +211,9 @@ class _Run:
     use_bf16: bool
 
 
-def _start(config, data, recipe: Recipe, epochs: int | None, eval_every: int | None, eval_episodes: int, seed: int,
+def _start(config, data, recipe: Recipe, epochs: int, eval_every: int, eval_episodes: int, seed: int,
            device: str | None, n_distractors) -> _Run:
     """Set a run up: the data with the config's frames, a seeded fresh policy, Adam and its cosine schedule."""
-    epochs = recipe.epochs if epochs is None else int(epochs)
-    eval_every = recipe.eval_every if eval_every is None else int(eval_every)
     ds = _dataset(data, (config if isinstance(config, PolicyConfig) else get_config(config)).frames)
     config = trained_config(config, recipe, ds.image_size)
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
