@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -87,9 +88,24 @@ def get_recipe(recipe: str | Recipe) -> Recipe:
     return RECIPES[recipe]
 
 
+#: Environment variable that overrides every recipe's precision: ``fp32``, ``bf16`` or ``auto``.
+#: ``LABKIT_PRECISION=fp32 pytest --nbval`` runs the course as a CPU without bf16 instructions would.
+PRECISION_ENV = "LABKIT_PRECISION"
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+def precision_of(recipe: Recipe) -> str:
+    """The precision asked for: ``$LABKIT_PRECISION`` when set, else the recipe's own."""
+    asked = os.environ.get(PRECISION_ENV, "").strip().lower() or recipe.precision
+    if asked not in PRECISIONS:
+        raise ValueError(f"{PRECISION_ENV}={asked!r} is not a precision; valid: {', '.join(PRECISIONS)}")
+    return asked
+
+
 def uses_bf16(recipe: Recipe, device: torch.device) -> bool:
     """Whether a recipe trains under bf16 autocast on ``device`` ("auto": where it pays off)."""
-    return recipe.precision == "bf16" or (recipe.precision == "auto" and bf16_available(device))
+    asked = precision_of(recipe)
+    return asked == "bf16" or (asked == "auto" and bf16_available(device))
 
 
 def bf16_available(device: torch.device) -> bool:
