@@ -33,7 +33,8 @@ def main(only: list[str]) -> None:
     from labkit.course import cache, coursekit
 
     notebooks = sorted(p for p in (REPO / "solutions").glob("*.ipynb") if not only or p.name[:2] in only)
-    with tempfile.TemporaryDirectory() as tmp:
+    # ignore_cleanup_errors: on Windows a file a kernel still holds open cannot be deleted (3.10+)
+    with tempfile.TemporaryDirectory(ignore_cleanup_errors=True) as tmp:
         print(f"{'notebook':28s} {'cold s':>7s} {'warm s':>7s} {'cache MiB':>10s}", flush=True)
         for path in notebooks:
             folder = Path(tmp) / path.stem

@@ -135,7 +135,7 @@ class _Writer:
         folder.mkdir(parents=True, exist_ok=True)
         for name, text in self.files.items():
             target = folder / name
-            if target.exists() and target.read_text() == text:
+            if target.exists() and target.read_bytes() == text.encode("utf-8"):  # byte for byte: \r\n differs
                 continue
             write_text(target, text)
 
@@ -327,8 +327,8 @@ def _build() -> tuple[_Writer, dict[str, ShapeInfo]]:
 
 def cache_dir() -> Path:
     """Where generated assets live: ``$LABKIT_CACHE/assets`` or ``~/.cache/labkit/assets``."""
-    root = os.environ.get("LABKIT_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "labkit")
-    return Path(root) / "assets"
+    root = os.environ.get("LABKIT_CACHE")
+    return (Path(root) if root else Path.home() / ".cache" / "labkit") / "assets"
 
 
 _LIBRARY: AssetLibrary | None = None

@@ -12,7 +12,6 @@ import io
 import multiprocessing.context
 import os
 import re
-import resource
 import signal
 import sys
 import threading
@@ -22,6 +21,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+try:
+    import resource
+except ImportError:  # Windows has no resource module: peak_rss_mib asks the Win32 API instead
+    resource = None
 
 from labkit.atomic import atomic_write
 from labkit.env import PutInEnv
@@ -198,16 +202,49 @@ def peak_rss_mib() -> float:
     """Peak resident memory of this process in MiB.
 
     Linux: ``VmHWM`` of /proc/self/status, because ``ru_maxrss`` survives the exec of a spawned
-    worker and would report the parent's peak. Elsewhere: ``ru_maxrss``.
+    worker and would report the parent's peak. macOS and other Unixes: ``ru_maxrss``. Windows (no
+    ``resource`` module): the process's peak working set. NaN where none of these can be read.
     """
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024.0  # kB
-    except OSError:
-        pass
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux, bytes on macOS
-    return peak / 2**20 if sys.platform == "darwin" else peak / 1024.0
+    if sys.platform.startswith("linux"):
+        try:
+            for line in Path("/proc/self/status").read_text(encoding="ascii", errors="replace").splitlines():
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0  # kB
+        except (OSError, ValueError, IndexError):
+            pass
+    if resource is not None:
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux, bytes on macOS
+        return peak / 2**20 if sys.platform == "darwin" else peak / 1024.0
+    if sys.platform == "win32":
+        try:
+            return _windows_peak_working_set() / 2**20
+        except (ImportError, OSError, AttributeError, ValueError):
+            pass
+    return float("nan")
+
+
+def _windows_peak_working_set() -> int:
+    """Bytes: ``PeakWorkingSetSize`` of this process (Win32 ``GetProcessMemoryInfo``)."""
+    import ctypes
+    from ctypes import wintypes
+
+    class Counters(ctypes.Structure):  # PROCESS_MEMORY_COUNTERS
+        _fields_ = [("cb", wintypes.DWORD), ("PageFaultCount", wintypes.DWORD),
+                    *((name, ctypes.c_size_t) for name in (
+                        "PeakWorkingSetSize", "WorkingSetSize", "QuotaPeakPagedPoolUsage", "QuotaPagedPoolUsage",
+                        "QuotaPeakNonPagedPoolUsage", "QuotaNonPagedPoolUsage", "PagefileUsage",
+                        "PeakPagefileUsage"))]
+
+    kernel32 = ctypes.WinDLL("kernel32")  # own instances: argtypes set here touch no one else's
+    psapi = ctypes.WinDLL("psapi")
+    kernel32.GetCurrentProcess.restype = wintypes.HANDLE
+    psapi.GetProcessMemoryInfo.argtypes = [wintypes.HANDLE, ctypes.POINTER(Counters), wintypes.DWORD]
+    psapi.GetProcessMemoryInfo.restype = wintypes.BOOL
+    counters = Counters()
+    counters.cb = ctypes.sizeof(Counters)
+    if not psapi.GetProcessMemoryInfo(kernel32.GetCurrentProcess(), ctypes.byref(counters), counters.cb):
+        raise OSError("GetProcessMemoryInfo failed")
+    return int(counters.PeakWorkingSetSize)
 
 
 def load_episode(path: Path, height: int, width: int) -> dict[str, np.ndarray]:

@@ -450,6 +450,12 @@ def test_check_wording_of(capsys: pytest.CaptureFixture[str]) -> None:
     fails(checks.check_wording_of, lambda sentence, i: sentence, "keeps '\\{pick\\}' and '\\{place\\}'")
 
 
+#: The limit is a SIGALRM alarm: where there is none (Windows) a check runs unlimited, and an answer
+#: that loops forever would hang these tests (the fallback is tested in tests/test_portability.py).
+needs_alarm = pytest.mark.skipif(not hasattr(__import__("signal"), "SIGALRM"), reason="no SIGALRM (Windows)")
+
+
+@needs_alarm
 def test_a_check_stops_an_answer_that_loops_forever(monkeypatch: pytest.MonkeyPatch) -> None:
     from labkit.course.checks import common
 
@@ -463,6 +469,7 @@ def test_a_check_stops_an_answer_that_loops_forever(monkeypatch: pytest.MonkeyPa
         checks.check_release_rule(my_release_rule)
 
 
+@needs_alarm
 def test_the_limit_is_not_swallowed_by_the_answer(monkeypatch: pytest.MonkeyPatch) -> None:
     """An answer that catches every Exception in its loop is stopped all the same."""
     from labkit.course.checks import common
@@ -480,6 +487,7 @@ def test_the_limit_is_not_swallowed_by_the_answer(monkeypatch: pytest.MonkeyPatc
         checks.check_cosine_similarity(my_cosine_similarity)
 
 
+@needs_alarm
 def test_the_limit_leaves_the_alarm_as_it_was(capsys: pytest.CaptureFixture[str]) -> None:
     import signal
 

@@ -89,6 +89,7 @@ def test_growing_n_extends_the_same_sequence(reference, tmp_path):
         collect_demos(tmp_path / "g", N - 1, seed=0, image_size=SMALL)
 
 
+@pytest.mark.skipif(not hasattr(os, "killpg"), reason="kills a process group with SIGKILL (POSIX only)")
 def test_resume_after_a_hard_kill(reference, tmp_path):
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "labkit", "collect", "--n", str(N), "--out", str(out),
