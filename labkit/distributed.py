@@ -65,7 +65,8 @@ def join(device: torch.device, batch_size: int) -> tuple[Group, torch.device]:
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
         torch.cuda.set_device(device)
     if not dist.is_initialized():
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+        # nccl is Linux-only (no Windows or macOS build has it): gloo elsewhere, which also reduces CUDA tensors
+        dist.init_process_group("nccl" if device.type == "cuda" and dist.is_nccl_available() else "gloo")
     return Group(rank, size), device
 
 

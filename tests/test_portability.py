@@ -239,3 +239,26 @@ def test_the_asset_cache_defaults_to_the_home_folder(tmp_path, monkeypatch):
     assert assets.cache_dir() == tmp_path / ".cache" / "labkit" / "assets"
     monkeypatch.setenv("LABKIT_CACHE", str(tmp_path / "elsewhere"))
     assert assets.cache_dir() == tmp_path / "elsewhere" / "assets"
+
+
+# --------------------------------------------------------------------------- torchrun
+
+
+@pytest.mark.parametrize("nccl, backend", [(True, "nccl"), (False, "gloo")])
+def test_gpus_join_with_gloo_where_torch_has_no_nccl(monkeypatch, nccl, backend):
+    """Windows and macOS builds of torch have no nccl: a CUDA process group then uses gloo."""
+    import torch
+    import torch.distributed as dist
+
+    from labkit import distributed
+
+    joined = []
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setenv("RANK", "1")
+    monkeypatch.setenv("LOCAL_RANK", "1")
+    monkeypatch.setattr(torch.cuda, "set_device", lambda device: None)
+    monkeypatch.setattr(dist, "is_initialized", lambda: False)
+    monkeypatch.setattr(dist, "is_nccl_available", lambda: nccl)
+    monkeypatch.setattr(dist, "init_process_group", lambda name: joined.append(name))
+    group, device = distributed.join(torch.device("cuda"), batch_size=8)
+    assert joined == [backend] and device == torch.device("cuda", 1) and (group.rank, group.size) == (1, 2)
