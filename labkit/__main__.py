@@ -92,7 +92,7 @@ def _table2_rows() -> tuple[str, ...]:
 def _bench(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="python -m labkit bench", description="Print speed figures.")
     parser.add_argument("what", choices=["env", "demos", "train"],
-                        help="env: reset, step, render and episode times; demos: collection speed, 1 and 2 workers; "
+                        help="env: reset, step, render and episode times and the pybullet build; demos: collection speed, 1 and 2 workers; "
                              "train: samples/s of the paper, cpu and fast recipes and their share of the matmul peak")
     parser.add_argument("--episodes", type=int, default=20, help="episodes (demos: kept per worker setting)")
     parser.add_argument("--image-size", type=_image_size, default=(128, 256), metavar="HxW")

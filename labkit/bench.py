@@ -14,6 +14,37 @@ from labkit.env import PutInEnv
 from labkit.oracle import Oracle
 
 
+#: The distributions that provide the ``pybullet`` module: the official build, and the fork with
+#: wheels for macOS, Windows and Python 3.12+ (requirements.txt picks one per platform).
+PYBULLET_DISTRIBUTIONS = ("pybullet", "pybullet-arm64")
+
+
+def pybullet_build() -> tuple[str, str]:
+    """``(distribution, version)`` of the pybullet build in use, e.g. ``("pybullet-arm64", "3.2.8")``.
+
+    The distribution whose installed files hold the imported ``pybullet`` module; where no record
+    names that file (a build outside pip), the first of :data:`PYBULLET_DISTRIBUTIONS` installed,
+    or ``("unknown", "")`` if none is.
+    """
+    import importlib.metadata as metadata
+    from pathlib import Path
+
+    import pybullet
+
+    module = Path(pybullet.__file__).resolve()
+    names = list(dict.fromkeys([*metadata.packages_distributions().get("pybullet", []), *PYBULLET_DISTRIBUTIONS]))
+    installed = []
+    for name in names:
+        try:
+            dist = metadata.distribution(name)
+        except metadata.PackageNotFoundError:
+            continue
+        installed.append((dist.metadata["Name"], dist.version))
+        if any(Path(dist.locate_file(f)).resolve() == module for f in dist.files or ()):
+            return installed[-1]
+    return installed[0] if installed else ("unknown", "")
+
+
 def _median_ms(samples: list[float]) -> float:
     return 1000.0 * statistics.median(samples)
 
@@ -46,6 +77,7 @@ def bench_env(episodes: int = 20, image_size: tuple[int, int] = (128, 256), n_di
         "render_ms": _median_ms(renders),
         "episode_ms": _median_ms(episode_s),
         "episodes": episodes,
+        "pybullet": " ".join(pybullet_build()),
     }
 
 
@@ -56,7 +88,8 @@ def print_env_bench(result: dict[str, float], image_size: tuple[int, int]) -> No
     print(f"reset   {result['reset_ms']:7.1f} ms   ({1000 / result['reset_ms']:6.1f} /s)")
     print(f"step    {result['step_ms']:7.1f} ms   ({1000 / result['step_ms']:6.1f} /s)  one move, incl. both views")
     print(f"render  {result['render_ms']:7.1f} ms   ({1000 / result['render_ms']:6.1f} /s)  one view, RGB + mask")
-    print(f"episode {result['episode_ms']:7.1f} ms   (target <= 500 ms): reset + 4 actions + 5 observations")
+    build = f", with {result['pybullet']}" if result.get("pybullet") else ""
+    print(f"episode {result['episode_ms']:7.1f} ms   (target <= 500 ms): reset + 4 actions + 5 observations{build}")
 
 
 def bench_demos(n: int = 40, image_size: tuple[int, int] = (128, 256), n_distractors: int = 1,

@@ -1,8 +1,9 @@
 """labkit installs on Python 3.10-3.13: pyproject.toml says so, and requirements.txt pins each package
-exactly once on each of them (environment markers where a release needs a newer Python).
+exactly once on each of them and on each platform (environment markers where a release needs a newer
+Python; pybullet's build chosen by platform and Python, the same way in pyproject.toml).
 
 That the pins resolve is checked by installing them: CI installs requirements.txt on 3.11 and 3.12
-(.ci/run); on 3.10 and 3.13 it was checked with `pip install --dry-run -r requirements.txt`.
+(.ci/run); tests/test_wheels.py resolves them, wheels only, for all 12 platforms and Pythons.
 """
 
 from __future__ import annotations
@@ -18,6 +19,22 @@ REPO = Path(__file__).resolve().parents[1]
 SUPPORTED = ("3.10", "3.11", "3.12", "3.13")
 #: Packages pinned from a Python onwards only (none of their releases supports the older ones).
 FROM_PYTHON = {"nbgrader": "3.11"}
+#: Distributions that provide the same module: a machine gets exactly one of each group.
+SAME_MODULE = {"pybullet-arm64": "pybullet"}
+#: Markers may also name the platform for these (which build has a wheel where): tests/test_wheels.py.
+BY_PLATFORM = {"pybullet", "pybullet-arm64"}
+#: The platforms tests/test_wheels.py resolves for, as environment markers see them.
+PLATFORMS = {
+    "linux-x86_64": {"sys_platform": "linux", "platform_machine": "x86_64", "platform_system": "Linux", "os_name": "posix"},
+    "macos-arm64": {"sys_platform": "darwin", "platform_machine": "arm64", "platform_system": "Darwin", "os_name": "posix"},
+    "windows-x86_64": {"sys_platform": "win32", "platform_machine": "AMD64", "platform_system": "Windows", "os_name": "nt"},
+}
+
+
+def environments():
+    for platform, markers in PLATFORMS.items():
+        for version in SUPPORTED:
+            yield platform, version, {**markers, "python_version": version, "python_full_version": f"{version}.0"}
 
 
 def requires_python() -> SpecifierSet:
@@ -44,25 +61,38 @@ def test_pyproject_admits_every_supported_python_and_this_one():
 
 def test_requirements_pin_each_package_once_on_each_supported_python():
     requirements = pins()
-    names = {r.name.lower() for r in requirements}
+    names = {SAME_MODULE.get(r.name.lower(), r.name.lower()) for r in requirements}
     assert {"torch", "pybullet", "numpy", "jupyterlab", "nbval"} <= names
-    for version in SUPPORTED:
-        environment = {"python_version": version, "python_full_version": f"{version}.0"}
-        chosen: dict[str, list[str]] = {}
+    for platform, version, environment in environments():
+        chosen: dict[str, list[tuple[str, str]]] = {}
         for r in requirements:
             if r.marker is None or r.marker.evaluate(environment):
-                chosen.setdefault(r.name.lower(), []).append(str(r.specifier))
+                chosen.setdefault(SAME_MODULE.get(r.name.lower(), r.name.lower()), []).append((r.name, str(r.specifier)))
         wanted = {n for n in names if tuple(map(int, version.split("."))) >= tuple(map(int, FROM_PYTHON.get(n, "0").split(".")))}
-        assert set(chosen) == wanted, (version, wanted ^ set(chosen))
+        assert set(chosen) == wanted, (platform, version, wanted ^ set(chosen))
         for name, specifiers in chosen.items():
-            assert len(specifiers) == 1 and specifiers[0].startswith("=="), (version, name, specifiers)
+            assert len(specifiers) == 1 and specifiers[0][1].startswith("=="), (platform, version, name, specifiers)
 
 
-def test_markers_only_split_by_python_version():
-    """(So the check above, which sets only the Python version, sees every pin a machine gets.)"""
+def test_markers_split_by_python_version_and_only_pybullet_by_platform():
+    """(So the check above, which sets the Python version and the platform, sees every pin a machine gets.)"""
     for r in pins():
         if r.marker is not None:
-            assert set(re.findall(r"[a-z_]+(?=\s*[<>=!])", str(r.marker))) <= {"python_version"}, r
+            allowed = {"python_version"} | ({"sys_platform", "platform_machine"} if r.name.lower() in BY_PLATFORM else set())
+            assert set(re.findall(r"[a-z_]+(?=\s*[<>=!])", str(r.marker))) <= allowed, r
+
+
+def test_pyproject_picks_the_same_pybullet_build_as_the_pins():
+    """pip install -e . and pip install -r requirements.txt bring the same build on each platform and Python."""
+    def build(requirements, environment):
+        return {r.name.lower() for r in requirements if r.name.lower() in BY_PLATFORM
+                and (r.marker is None or r.marker.evaluate(environment))}
+
+    for platform, version, environment in environments():
+        pinned, declared = build(pins(), environment), build(project_dependencies(), environment)
+        assert len(pinned) == 1 and pinned == declared, (platform, version, pinned, declared)
+        official = platform == "linux-x86_64" and version in ("3.10", "3.11")
+        assert pinned == ({"pybullet"} if official else {"pybullet-arm64"}), (platform, version, pinned)
 
 
 def project_dependencies() -> list[Requirement]:
