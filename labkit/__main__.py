@@ -61,6 +61,36 @@ def _task_options(parser: argparse.ArgumentParser, ranges: bool) -> None:
                         help="which object x container pairs the episodes ask for (default: all)")
 
 
+def _device(text: str):
+    """``--device``: a torch device labkit.devices.resolve_device accepts and this machine has."""
+    from labkit.devices import resolve_device
+
+    try:
+        return resolve_device(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
+def _device_option(parser: argparse.ArgumentParser, what: str) -> None:
+    from labkit.devices import AUTO_PICKS, DEVICE_NAMES
+
+    parser.add_argument("--device", type=_device, default="auto", metavar="|".join(DEVICE_NAMES),
+                        help=f"where {what} runs (default: auto). {AUTO_PICKS}; cuda:N for the N-th GPU")
+
+
+def _note_device(device, recipe=None, processes: int = 1) -> None:
+    """``device: cpu (bf16 autocast)`` on stderr, once (it varies by machine): what a command runs on."""
+    from labkit.devices import describe
+    from labkit.progress import note
+
+    autocast = None
+    if recipe is not None:
+        from labkit.training import autocast_dtype, get_recipe
+
+        autocast = autocast_dtype(get_recipe(recipe), device)
+    note(f"device: {describe(device, autocast)}" + (f", {processes} processes" if processes > 1 else ""))
+
+
 def _task_kwargs(args: argparse.Namespace) -> dict:
     return {"distractor_sampler": args.distractor_sampler, "wording": args.wording, "split": args.split}
 
@@ -218,12 +248,15 @@ def _train(argv: list[str]) -> int:
     parser.add_argument("--distractors", type=_distractors,
                         help="distractors of the validation rollouts (default: what the data's episodes had)")
     parser.add_argument("--seed", type=int, default=0)
+    _device_option(parser, "training")
     args = parser.parse_args(argv)
     from labkit.training import train
 
+    if os.environ.get("RANK", "0") == "0":
+        _note_device(args.device, args.recipe, int(os.environ.get("WORLD_SIZE", "1")))
     result = train(args.config, args.data, epochs=args.epochs, eval_every=args.eval_every,
                    eval_episodes=args.eval_episodes, seed=args.seed, out=args.out, recipe=args.recipe,
-                   n_distractors=args.distractors)
+                   device=args.device, n_distractors=args.distractors)
     if os.environ.get("RANK", "0") != "0":  # under torchrun only rank 0 speaks (labkit.distributed)
         return 0
     for epoch, rate in result.success_history:
@@ -240,6 +273,7 @@ def _evaluate(argv: list[str]) -> int:
     parser.add_argument("--seed", type=int, default=1234, help="episodes use seeds S, S+1, ...")
     _task_options(parser, ranges=False)
     parser.add_argument("--json", metavar="OUT", help="also write the result as JSON")
+    _device_option(parser, "the policy")
     args = parser.parse_args(argv)
     import json
 
@@ -251,9 +285,10 @@ def _evaluate(argv: list[str]) -> int:
     except (FileNotFoundError, CheckpointError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    _note_device(args.device)
     try:
         result = evaluate(policy, episodes=args.episodes, seed=args.seed, n_distractors=args.distractors,
-                          keep_rollouts=False, **_task_kwargs(args))
+                          keep_rollouts=False, device=args.device, **_task_kwargs(args))
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
@@ -285,8 +320,11 @@ def _experiment(argv: list[str]) -> int:
     parser.add_argument("--results", default="data/results")
     parser.add_argument("--runs", help="training run folders (default: runs/table2 or runs/generalization)")
     parser.add_argument("--workers", type=int, default=2, help="collection processes (default: %(default)s)")
-    parser.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
+    _device_option(parser, "training")
     args = parser.parse_args(argv)
+    from labkit.training import DEFAULT_RECIPE
+
+    _note_device(args.device, args.recipe if args.what == "table2" else DEFAULT_RECIPE)  # generalization: the default's
     rows = tuple(r.strip() for r in args.rows.split(",") if r.strip()) if args.rows else None
     try:
         if args.what == "generalization":

@@ -100,16 +100,24 @@ def rollout(env: PutInEnv, act: Callable[[list[dict[str, np.ndarray]], str], dic
 def evaluate(policy, episodes: int = 40, seed: int = 0, n_distractors: int | tuple[int, int] = 1,
              exclude_seeds: set[int] | None = None, keep_rollouts: bool = True,
              env: PutInEnv | None = None, *, distractor_sampler: str = "random", wording: str = "template",
-             split: str = "all") -> dict[str, Any]:
+             split: str = "all", device=None) -> dict[str, Any]:
     """Roll ``policy`` out on seeds ``seed, seed+1, …`` (skipping ``exclude_seeds``).
 
     The episodes ask what ``n_distractors``, ``distractor_sampler``, ``wording`` and ``split`` say
     (:mod:`labkit.tasks`; ignored when an ``env`` is given: its own settings are used). Returns
     ``success_rate``, ``successes``, ``episodes``, ``seeds``, those four settings and (unless
     ``keep_rollouts`` is false) the :class:`Rollout` of every episode.
+
+    ``device``: where the policy's forward passes run ("auto", "cpu", "cuda", "mps":
+    :func:`labkit.devices.resolve_device`; the policy is moved there, and each observation with
+    it); ``None``: wherever the policy already is (a loaded checkpoint: the CPU). In fp32 on every device.
     """
     if isinstance(episodes, bool) or not isinstance(episodes, (int, np.integer)) or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    if device is not None:
+        from labkit.devices import resolve_device
+
+        policy.to(resolve_device(device))
     own_env = env is None
     env = env or PutInEnv(n_distractors=n_distractors, image_size=policy_observation_size(policy),
                           distractor_sampler=distractor_sampler, wording=wording, split=split)

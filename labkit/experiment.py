@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from labkit.atomic import write_text
+from labkit.devices import resolve_device
 from labkit.evaluation import VALIDATION_SEED, evaluate
 
 #: The rows of Table 2: the paper's network and its two ablations, then labkit's keypoint rows.
@@ -55,6 +56,8 @@ def device_name(device: torch.device) -> str:
                 break
     except OSError:
         pass
+    if device.type == "mps":
+        return f"Apple MPS ({model})"
     return f"{model}, {torch.get_num_threads()} torch threads"
 
 
@@ -86,7 +89,7 @@ def run_table2(demos: str | Path | None = None, results: str | Path = "data/resu
                runs: str | Path = "runs/table2", recipe: str | None = None, epochs: int | None = None,
                eval_every: int | None = None, eval_episodes: int = 40, test_episodes: int = 100,
                test_seed: int = TEST_SEED, n_demos: int = 1000, workers: int = 2, seed: int = 0,
-               rows: tuple[str, ...] = TABLE2_ROWS, device: str | None = None,
+               rows: tuple[str, ...] = TABLE2_ROWS, device: str | torch.device | None = "auto",
                checkpoint: str | Path | None = None) -> dict[str, Any]:
     """Collect, train, validate and test every row of Table 2 with one recipe; returns the results table.
 
@@ -109,7 +112,7 @@ def run_table2(demos: str | Path | None = None, results: str | Path = "data/resu
     out_file = results_path(results, recipe)
     collect_demos(demos, n_demos, seed=seed, workers=workers, image_size=chosen.observation_size)
     dataset = DemoDataset(demos)
-    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    dev = resolve_device(device)
     table = load_table(out_file) if out_file.exists() else {"format": RESULTS_FORMAT, "recipe": recipe, "rows": {}}
     # everything that decides a row, the recipe's own values included (a recipe can change between versions)
     settings = {"recipe": recipe, "recipe_values": json.loads(json.dumps(dataclasses.asdict(chosen))),

@@ -24,6 +24,7 @@ from typing import Any
 import torch
 
 from labkit.atomic import write_text
+from labkit.devices import resolve_device
 from labkit.evaluation import evaluate, success_interval
 # a row's kept failures are stored and read as Table 2's are (notebook 08 calls them from here)
 from labkit.experiment import TEST_SEED, keep_failures, load_explanations, load_failures  # noqa: F401
@@ -109,7 +110,7 @@ def load_results(path: str | Path) -> dict[str, Any]:
 def run_generalization(data: str | Path = "data", results: str | Path = "data/results",
                        runs: str | Path = "runs/generalization", rows: tuple[str, ...] = ROW_NAMES,
                        n_demos: int = GENERALIZATION_DEMOS, test_episodes: int = 100, workers: int = 2,
-                       baseline: str | Path | None = None, device: str | None = None,
+                       baseline: str | Path | None = None, device: str | torch.device | None = "auto",
                        checkpoint: str | Path | None = "data/checkpoints/ours.pt", epochs: int | None = None,
                        eval_every: int | None = None, eval_episodes: int = 40) -> dict[str, Any]:
     """Collect, train and test what ``rows`` need; returns the table (also written to ``generalization.json``).
@@ -129,7 +130,7 @@ def run_generalization(data: str | Path = "data", results: str | Path = "data/re
     table = load_results(out_file) if out_file.exists() else {
         "format": RESULTS_FORMAT, "kind": "generalization", "recipe": DEFAULT_RECIPE, "trainings": {}, "rows": {},
         "baseline": {}}
-    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    dev = resolve_device(device)
     baseline_policy = None
     for training in dict.fromkeys(row.training for row in chosen):
         schedule = {"epochs": epochs, "eval_every": eval_every, "eval_episodes": eval_episodes}

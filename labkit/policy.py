@@ -423,7 +423,8 @@ class Policy(nn.Module):
         batch = {k: torch.from_numpy(v).unsqueeze(0) for k, v in stacked.items() if k != "ee_state"}
         batch["ee_state"] = torch.from_numpy(history[-1]["ee_state"]).unsqueeze(0)
         batch["language"] = self.language.encode([instruction])
-        return batch
+        device = next(self.parameters()).device  # the policy's: the CPU, or where evaluate(device=...) put it
+        return {k: v.to(device) for k, v in batch.items()}
 
     @torch.no_grad()
     def explain(self, history: list[dict[str, np.ndarray]], instruction: str) -> dict[str, Any]:
@@ -443,8 +444,8 @@ class Policy(nn.Module):
         for view in VIEWS:
             _, masks = self._view(batch[f"rgb_{view}"], batch[f"seg_{view}"])
             weights, centroids = self.keypoints.weights(masks, batch["language"])
-            out["weights"][view] = weights[0].numpy()
-            out["keypoints"][view] = LanguageKeypoints.pool(weights, centroids)[0].numpy()
+            out["weights"][view] = weights[0].cpu().numpy()
+            out["keypoints"][view] = LanguageKeypoints.pool(weights, centroids)[0].cpu().numpy()
         return out
 
     @torch.no_grad()
@@ -452,8 +453,8 @@ class Policy(nn.Module):
         """The action for the latest observation of ``history`` (earlier ones feed the frame stack)."""
         self.eval()
         out = self(self._history_batch(history, instruction))
-        pos = denormalize_pos(out["pos"][0]).numpy()
-        rot = out["rot"][0].numpy()
+        pos = denormalize_pos(out["pos"][0]).cpu().numpy()
+        rot = out["rot"][0].cpu().numpy()
         if not np.all(np.isfinite(rot)) or np.linalg.norm(rot) < 1e-6:
             rot = np.array([1.0, 0.0, 0.0, 0.0])
         return {

@@ -33,6 +33,7 @@ import torch
 
 from labkit import distributed
 from labkit.atomic import write_text
+from labkit.devices import resolve_device
 from labkit.distributed import Group
 from labkit.evaluation import VALIDATION_SEED, evaluate
 from labkit.policy import CheckpointError, Policy, PolicyConfig, bc_loss, get_config, load_policy, normalize_pos
@@ -51,7 +52,7 @@ class Recipe:
     batch_size: int = 20
     lr: float = 5e-4
     lr_min: float = 1e-5
-    precision: str = "auto"  # "auto": bf16 autocast where the CPU/GPU supports it, else fp32
+    precision: str = "auto"  # "auto": bf16 or fp16 autocast where the device supports it, else fp32 (autocast_dtype)
     keypoint_lr: float = 1e-2  # the language keypoints (labkit's addition) learn faster than the rest
     observation_size: tuple[int, int] = (128, 256)  # what its demonstrations are rendered at (`experiment` collects it)
 
@@ -102,10 +103,43 @@ def precision_of(recipe: Recipe) -> str:
     return asked
 
 
+def autocast_dtype(recipe: Recipe, device: torch.device) -> torch.dtype | None:
+    """The dtype a recipe's forward passes autocast to on ``device``; ``None``: no autocast, fp32 throughout.
+
+    ``fp32`` (the recipe's or ``$LABKIT_PRECISION``'s) is fp32 on every device, ``bf16`` is bf16 on
+    every device. ``auto`` picks per device:
+
+    * CPU: bf16 where the CPU has AMX or AVX-512-BF16 (:func:`bf16_available`), else fp32;
+    * CUDA: bf16 where ``torch.cuda.is_bf16_supported()``, else fp16;
+    * MPS: fp16. torch 2.14 autocasts to fp16 on MPS and its ``torch.amp.GradScaler("mps")`` has
+      MPS kernels (``_amp_foreach_non_finite_check_and_unscale_``, ``_amp_update_scale_``; the
+      scaler takes the reciprocal of its scale in fp32 there, MPS has no fp64), so fp16 trains
+      with gradient scaling as on CUDA rather than falling back to fp32. bf16 on MPS needs
+      macOS 14, so ``auto`` does not pick it; ``LABKIT_PRECISION=bf16`` still can.
+
+    fp16 trains with a ``torch.amp.GradScaler`` (:func:`needs_grad_scaler`): its 5 exponent bits
+    would flush small gradients to zero unscaled; bf16 has fp32's range and needs none.
+    """
+    asked = precision_of(recipe)
+    if asked == "fp32":
+        return None
+    if asked == "bf16":
+        return torch.bfloat16
+    if device.type == "cuda":
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    if device.type == "mps":
+        return torch.float16
+    return torch.bfloat16 if bf16_available(device) else None
+
+
+def needs_grad_scaler(autocast: torch.dtype | None) -> bool:
+    """Whether training at ``autocast`` scales its loss (fp16 only)."""
+    return autocast == torch.float16
+
+
 def uses_bf16(recipe: Recipe, device: torch.device) -> bool:
     """Whether a recipe trains under bf16 autocast on ``device`` ("auto": where it pays off)."""
-    asked = precision_of(recipe)
-    return asked == "bf16" or (asked == "auto" and bf16_available(device))
+    return autocast_dtype(recipe, device) == torch.bfloat16
 
 
 def bf16_available(device: torch.device) -> bool:
@@ -171,10 +205,13 @@ def trained_config(config: str | PolicyConfig, recipe: Recipe, observation_size:
 
 def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_every: int | None = None,
           eval_episodes: int = 40, seed: int = 0, out: str | Path | None = None, recipe: str | Recipe = DEFAULT_RECIPE,
-          device: str | None = None, n_distractors: int | tuple[int, int] | None = None) -> TrainResult:
+          device: str | torch.device | None = "auto",
+          n_distractors: int | tuple[int, int] | None = None) -> TrainResult:
     """Behavioural cloning of ``config`` ("ours", "no_embedding", "no_stacking", …) on demonstrations ``data``.
 
     ``data``: a :class:`~labkit.demos.DemoDataset` or its folder. ``eval_every=0``: no rollouts.
+    ``device``: "auto" (CUDA, else MPS, else the CPU), "cpu", "cuda", "cuda:N" or "mps"
+    (:func:`labkit.devices.resolve_device`); it trains at :func:`autocast_dtype`'s precision there.
     ``out``: a folder for checkpoints and history (resumes if it holds a run of the same settings).
     Validation rollouts ask what the data's episodes asked (:func:`data_task`); ``n_distractors``
     overrides their distractor count.
@@ -183,14 +220,15 @@ def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_e
     policy, group, out_dir = run.policy, run.group, Path(out) if out is not None else None
     start_epoch, history, best = 0, [], None
     if out_dir is not None and (out_dir / "last.pt").exists():
-        start_epoch, history, best = _resume(out_dir / "last.pt", run.settings, policy, run.optimizer, run.schedule)
+        start_epoch, history, best = _resume(out_dir / "last.pt", run.settings, policy, run.optimizer, run.schedule,
+                                             run.scaler)
     language = policy.language.encode(run.ds.instructions).to(run.dev)  # frozen: every instruction encoded once
     model = policy if group.size == 1 else torch.nn.parallel.DistributedDataParallel(policy)
     bar = progress(total=run.epochs, desc=f"train {policy.config.name}", initial=start_epoch, unit="epoch",
                    shown=group.main)
     for epoch in range(start_epoch + 1, run.epochs + 1):
         record = _train_epoch(model, run.optimizer, run.schedule, run.ds, language, run.recipe, epoch, seed, run.dev,
-                              run.use_bf16, group)
+                              run.autocast, group, run.scaler)
         if run.eval_every and (epoch % run.eval_every == 0 or epoch == run.epochs) and group.main:
             record.update(_validate(policy, eval_episodes, run.task, {int(s) for s in run.ds.seeds}, run.dev))
             if best is None or record["success_rate"] >= best:  # a tie goes to the later, more trained one
@@ -199,7 +237,8 @@ def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_e
                     policy.save(out_dir / "best.pt", extra={"epoch": epoch, "success_rate": best, "settings": run.settings})
         history.append(record)
         if out_dir is not None and group.main:
-            _save_run(out_dir, policy, run.optimizer, run.schedule, run.settings, history, best, epoch == run.epochs)
+            _save_run(out_dir, policy, run.optimizer, run.schedule, run.settings, history, best, epoch == run.epochs,
+                      run.scaler)
         group.barrier()  # the others wait while rank 0 validates and saves
         bar.update(1)
         bar.set_postfix(loss=f"{record['loss']:.4f}", **({"success": record["success_rate"]} if "success_rate" in record else {}))
@@ -224,15 +263,16 @@ class _Run:
     schedule: Any
     task: dict[str, Any]  # what the validation rollouts ask
     settings: dict[str, Any]  # everything that decides the run (a resumed run must match it)
-    use_bf16: bool
+    autocast: torch.dtype | None  # autocast_dtype: bf16, fp16 or None (fp32)
+    scaler: torch.amp.GradScaler  # enabled for fp16 only; disabled, it passes the loss and step through
 
 
 def _start(config, data, recipe: Recipe, epochs: int, eval_every: int, eval_episodes: int, seed: int,
-           device: str | None, n_distractors) -> _Run:
+           device: str | torch.device | None, n_distractors) -> _Run:
     """Set a run up: the data with the config's frames, a seeded fresh policy, Adam and its cosine schedule."""
     ds = _dataset(data, (config if isinstance(config, PolicyConfig) else get_config(config)).frames)
     config = trained_config(config, recipe, ds.image_size)
-    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    dev = resolve_device(device)
     group, dev = distributed.join(dev, recipe.batch_size)  # under torchrun: this process's rank and device
     torch.manual_seed(seed)
     policy = Policy(config).to(dev)
@@ -245,8 +285,10 @@ def _start(config, data, recipe: Recipe, epochs: int, eval_every: int, eval_epis
                 "n_distractors": task["n_distractors"], "data": _fingerprint(ds)}
     if any(task[key] != default for key, default in TASK_DEFAULTS.items()):
         settings["validation_task"] = task
+    autocast = autocast_dtype(recipe, dev)
+    scaler = torch.amp.GradScaler(dev.type, enabled=needs_grad_scaler(autocast))
     return _Run(recipe, epochs, eval_every, ds, dev, group, policy, optimizer, schedule, task, settings,
-                uses_bf16(recipe, dev))
+                autocast, scaler)
 
 
 def _adam_options(device: torch.device) -> dict[str, Any]:
@@ -255,12 +297,15 @@ def _adam_options(device: torch.device) -> dict[str, Any]:
 
 
 def _train_epoch(model, optimizer, schedule, ds, language: torch.Tensor, recipe: Recipe, epoch: int,
-                 seed: int, dev: torch.device, use_bf16: bool, group: Group = Group()) -> dict[str, Any]:
+                 seed: int, dev: torch.device, autocast: torch.dtype | None, group: Group = Group(),
+                 scaler: torch.amp.GradScaler | None = None) -> dict[str, Any]:
     """One pass over the transitions in a seeded order; the epoch's mean loss terms and its time.
 
     ``model``: the Policy, or the DistributedDataParallel around it; each of ``group``'s processes
-    trains on its share of every batch (every process draws the same order).
+    trains on its share of every batch (every process draws the same order). ``autocast``: the
+    forward's dtype (None: fp32); ``scaler``: the fp16 GradScaler (none, or a disabled one: plain steps).
     """
+    scaler = scaler if scaler is not None else torch.amp.GradScaler(dev.type, enabled=False)
     started = time.perf_counter()
     policy = getattr(model, "module", model)  # the Policy inside DistributedDataParallel
     model.train()
@@ -274,14 +319,15 @@ def _train_epoch(model, optimizer, schedule, ds, language: torch.Tensor, recipe:
         batch = {k: v.to(dev) for k, v in batch.items()}
         batch["language"] = language[batch["episode"]]
         batch["pos"] = normalize_pos(batch["pos"])  # the loss compares positions in workspace units
-        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=use_bf16):
+        with torch.autocast(dev.type, dtype=autocast or torch.bfloat16, enabled=autocast is not None):
             pred = model(batch)
         loss, terms = bc_loss({k: v.float() for k, v in pred.items()}, batch, policy.config.loss_weights)
         optimizer.zero_grad(set_to_none=True)
         mine = len(batch["pos"])
         # DDP averages the processes' gradients: weighted so, they are the gradient of the batch's mean
-        (loss if group.size == 1 else loss * (mine * group.size / len(whole))).backward()
-        optimizer.step()
+        scaler.scale(loss if group.size == 1 else loss * (mine * group.size / len(whole))).backward()
+        scaler.step(optimizer)  # fp16: unscaled first, and skipped where a gradient overflowed
+        scaler.update()
         schedule.step()
         share = mine / len(ds)
         values = [loss.item() * share] + [v.item() * share for v in terms.values()]
@@ -315,7 +361,7 @@ def _validate(policy: Policy, episodes: int, task: dict[str, Any], exclude: set[
 
 
 def _save_run(out_dir: Path, policy: Policy, optimizer, schedule, settings: dict[str, Any],
-              history: list[dict[str, Any]], best: float | None, finished: bool) -> None:
+              history: list[dict[str, Any]], best: float | None, finished: bool, scaler=None) -> None:
     """``last.pt`` (weights, optimizer, schedule: a resumable state) and ``history.json``, both atomic.
 
     A finished run keeps no optimizer state: nothing resumes it, and Adam's two moments would
@@ -324,12 +370,14 @@ def _save_run(out_dir: Path, policy: Policy, optimizer, schedule, settings: dict
     state = {"epoch": history[-1]["epoch"], "history": history, "best": best, "settings": settings}
     if not finished:
         state.update(optimizer=optimizer.state_dict(), schedule=schedule.state_dict())
+        if scaler is not None and scaler.is_enabled():  # fp16: the loss scale it had found
+            state["scaler"] = scaler.state_dict()
     policy.save(out_dir / "last.pt", extra=state)
     write_text(out_dir / "history.json",
                json.dumps({"settings": settings, "history": history, "best_success": best}, indent=1) + "\n")
 
 
-def _resume(last: Path, settings: dict[str, Any], policy: Policy, optimizer, schedule):
+def _resume(last: Path, settings: dict[str, Any], policy: Policy, optimizer, schedule, scaler=None):
     """Load the state of an interrupted run; refuse one trained with other settings."""
     payload = torch.load(last, map_location="cpu", weights_only=True)
     extra = payload.get("extra", {})
@@ -344,6 +392,8 @@ def _resume(last: Path, settings: dict[str, Any], policy: Policy, optimizer, sch
     if "optimizer" in extra:  # a finished run has none, and nothing left to train
         optimizer.load_state_dict(extra["optimizer"])
         schedule.load_state_dict(extra["schedule"])
+        if scaler is not None and scaler.is_enabled() and "scaler" in extra:
+            scaler.load_state_dict(extra["scaler"])
     return int(extra["epoch"]), list(extra["history"]), extra["best"]
 
 

@@ -95,7 +95,7 @@ def cached_demos(n: int = NOTEBOOK_DEMOS, seed: int = 0, image_size: tuple[int, 
 
 def cached_train(config, demos, recipe="notebook", epochs: int | None = None, seed: int = 0,
                  eval_every: int | None = None, eval_episodes: int = NOTEBOOK_EVAL_EPISODES,
-                 n_distractors: int = 1):
+                 n_distractors: int = 1, device="auto"):  # device: train's, not in the hash
     """:func:`labkit.training.train` into ``data/cache/train-<hash>/``: trained once, then loaded.
 
     ``config``: a name of :data:`labkit.policy.CONFIGS` or a ``PolicyConfig``; ``demos``: a
@@ -117,4 +117,4 @@ def cached_train(config, demos, recipe="notebook", epochs: int | None = None, se
     folder = cache_folder("train", settings)
     note(f"{'loading' if (folder / 'history.json').exists() else 'training'} {shown(folder)}")
     return train(config, demos, epochs=epochs, eval_every=eval_every, eval_episodes=eval_episodes, seed=seed,
-                 out=folder, recipe=recipe, n_distractors=n_distractors)
+                 out=folder, recipe=recipe, n_distractors=n_distractors, device=device)
