@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from pathlib import Path
 
 
 def _image_size(text: str) -> tuple[int, int]:
@@ -261,7 +262,7 @@ def _train(argv: list[str]) -> int:
         return 0
     for epoch, rate in result.success_history:
         print(f"epoch {epoch}: validation success {rate:.2f}")
-    print(f"checkpoints: {args.out}/last.pt, {args.out}/best.pt")
+    print(f"checkpoints: {Path(args.out) / 'last.pt'}, {Path(args.out) / 'best.pt'}")
     return 0
 
 
@@ -355,6 +356,9 @@ COMMANDS = {
 
 def main(argv: list[str] | None = None) -> int:
     """Dispatch to a command; returns its exit code."""
+    for stream in (sys.stdout, sys.stderr):  # a Windows console or pipe (cp1252) cannot encode ✓, ≥, ×
+        if hasattr(stream, "reconfigure"):
+            stream.reconfigure(errors="backslashreplace")
     argv = sys.argv[1:] if argv is None else argv
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
         print(f"usage: python -m labkit {{{','.join(COMMANDS)}}} [options]")

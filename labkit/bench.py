@@ -106,7 +106,7 @@ def bench_demos(n: int = 40, image_size: tuple[int, int] = (128, 256), n_distrac
 
     results = {}
     for w in workers:
-        with tempfile.TemporaryDirectory() as tmp:
+        with tempfile.TemporaryDirectory(ignore_cleanup_errors=True) as tmp:
             summary = collect(Path(tmp) / "demos", n, workers=w, n_distractors=n_distractors,
                               image_size=image_size)
             size_mib = sum(f.stat().st_size for f in (Path(tmp) / "demos").iterdir()) / 2**20

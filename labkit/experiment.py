@@ -50,7 +50,7 @@ def device_name(device: torch.device) -> str:
         return torch.cuda.get_device_name(device)
     model = platform.processor() or "CPU"
     try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
+        for line in Path("/proc/cpuinfo").read_text(encoding="ascii", errors="replace").splitlines():
             if line.startswith("model name"):
                 model = line.split(":", 1)[1].strip()
                 break
@@ -79,7 +79,7 @@ def load_table(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no results at {path}: run `python -m labkit experiment table2` to make them")
-    table = json.loads(path.read_text())
+    table = json.loads(path.read_text(encoding="utf-8"))
     if table.get("format") != RESULTS_FORMAT or "rows" not in table:
         raise ValueError(f"{path} is not a labkit Table 2 results file (format {RESULTS_FORMAT})")
     return table
@@ -236,7 +236,7 @@ def load_explanation(path: str | Path) -> list[dict[str, Any]]:
         raise FileNotFoundError(f"no explanation at {path}: it is written when the experiment keeps the failure")
     return [{"keypoints": {v: np.asarray(k) for v, k in e["keypoints"].items()},
              "weights": {v: np.asarray(w) for v, w in e["weights"].items()},
-             "image_size": tuple(e["image_size"])} for e in json.loads(path.read_text())]
+             "image_size": tuple(e["image_size"])} for e in json.loads(path.read_text(encoding="utf-8"))]
 
 
 def table_rows(table: dict[str, Any]) -> list[dict[str, Any]]:

@@ -101,7 +101,7 @@ def load_results(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no results at {path}: run `python -m labkit experiment generalization`")
-    table = json.loads(path.read_text())
+    table = json.loads(path.read_text(encoding="utf-8"))
     if table.get("format") != RESULTS_FORMAT or table.get("kind") != "generalization":
         raise ValueError(f"{path} is not a labkit generalization results file (format {RESULTS_FORMAT})")
     return table

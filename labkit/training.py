@@ -147,7 +147,7 @@ def bf16_available(device: torch.device) -> bool:
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
     try:
-        flags = Path("/proc/cpuinfo").read_text()
+        flags = Path("/proc/cpuinfo").read_text(encoding="ascii", errors="replace")  # Linux only
     except OSError:
         return False
     return "amx_bf16" in flags or "avx512_bf16" in flags

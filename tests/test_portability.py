@@ -262,3 +262,15 @@ def test_gpus_join_with_gloo_where_torch_has_no_nccl(monkeypatch, nccl, backend)
     monkeypatch.setattr(dist, "init_process_group", lambda name: joined.append(name))
     group, device = distributed.join(torch.device("cuda"), batch_size=8)
     assert joined == [backend] and device == torch.device("cuda", 1) and (group.rank, group.size) == (1, 2)
+
+
+def test_the_command_line_prints_symbols_on_a_console_that_cannot_encode_them(tmp_path):
+    """A Windows console or pipe in cp1252 cannot encode ✓ or ≥: the CLI escapes them instead of crashing."""
+    import subprocess
+    import sys
+
+    code = "import sys; from labkit.__main__ import main; main(['--help']); print('\\u2713 \\u2265')"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, env={**__import__("os").environ,
+                          "PYTHONIOENCODING": "cp1252"}, timeout=60)
+    assert done.returncode == 0, done.stderr.decode(errors="replace")
+    assert b"\\u2713 \\u2265" in done.stdout
