@@ -173,21 +173,21 @@ def bench_train(config: str = "ours", recipes: tuple[str, ...] = ("paper", "cpu"
 
     Random inputs of the shapes training feeds (both views, the config's frames, images shrunk
     once to the network's size as :meth:`labkit.DemoDataset.batch` does), the recipe's batch size,
-    precision and optimizer (fused Adam with the keypoints' own learning rate); the first two
-    steps are warm-up. FLOPs per step come from torch's own counter.
+    precision (``$LABKIT_PRECISION`` overrides it), memory format and optimizer (fused Adam with
+    the keypoints' own learning rate); the first two steps are warm-up. FLOPs per step come from torch's own counter.
     """
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
     from labkit.policy import Policy, get_config
-    from labkit.training import _adam_options, _parameter_groups, get_recipe, uses_bf16
+    from labkit.training import MEMORY_FORMAT, _adam_options, _parameter_groups, get_recipe, uses_bf16
 
     rows = []
     peaks = {"float32": matmul_gflops(dtype="float32"), "bfloat16": matmul_gflops(dtype="bfloat16")}
     for name in recipes:
         recipe = get_recipe(name)
         cfg = get_config(config, image_size=recipe.image_size, observation_size=recipe.observation_size)
-        policy = Policy(cfg)
+        policy = Policy(cfg).to(memory_format=MEMORY_FORMAT)  # as train keeps it
         optimizer = torch.optim.Adam(_parameter_groups(policy, recipe), lr=recipe.lr,
                                      **_adam_options(torch.device("cpu")))
         batch = _random_batch(cfg, recipe.batch_size, shrunk=True)

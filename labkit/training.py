@@ -58,11 +58,13 @@ class Recipe:
 
 
 #: Epochs of the fast recipe (1000 demonstrations, validated every 2 epochs) and of the notebook
-#: recipe (300 demonstrations, validated once, at the end). Measured on 200 fresh episodes (seeds
-#: 7,000,000+, neither validation nor test): the fast recipe's last checkpoint succeeds in 191 after
-#: 5 epochs and 198 after 8.
+#: recipe (300 demonstrations, validated once, at the end). Measured on fresh episodes (seeds
+#: 7,000,000+, neither validation nor test): the fast recipe's last checkpoint succeeds in 191 of
+#: 200 after 5 epochs and 198 after 8. The notebook recipe's `ours`, trained in fp32 (no bf16) on
+#: 2 cores: 87/100 after 6 epochs, 93/100 after 7 (105 s of training), 92/100 after 8 (126 s);
+#: under bf16, 91/100 after 6. Seven keeps a student's fp32 training under two minutes.
 FAST_EPOCHS = 8
-NOTEBOOK_EPOCHS = 8
+NOTEBOOK_EPOCHS = 7
 
 
 RECIPES: dict[str, Recipe] = {
@@ -130,6 +132,21 @@ def autocast_dtype(recipe: Recipe, device: torch.device) -> torch.dtype | None:
     if device.type == "mps":
         return torch.float16
     return torch.bfloat16 if bf16_available(device) else None
+
+
+#: Names of :func:`autocast_dtype`'s answers, as runs and the notebooks' cache record them.
+PRECISION_NAMES = {None: "fp32", torch.bfloat16: "bf16", torch.float16: "fp16"}
+
+
+def precision_name(recipe: Recipe, device: torch.device) -> str:
+    """"fp32", "bf16" or "fp16": what a run of ``recipe`` trains at on ``device`` (part of its settings)."""
+    return PRECISION_NAMES[autocast_dtype(recipe, device)]
+
+
+#: The memory layout training keeps the network's weights in: oneDNN's CPU convolutions run
+#: faster on channels-last tensors (``bench train``, the fast recipe: +14 % samples/s in fp32,
+#: +3 % under bf16 autocast). The weights' values, and so the checkpoints, are the same either way.
+MEMORY_FORMAT = torch.channels_last
 
 
 def needs_grad_scaler(autocast: torch.dtype | None) -> bool:
@@ -275,7 +292,7 @@ def _start(config, data, recipe: Recipe, epochs: int, eval_every: int, eval_epis
     dev = resolve_device(device)
     group, dev = distributed.join(dev, recipe.batch_size)  # under torchrun: this process's rank and device
     torch.manual_seed(seed)
-    policy = Policy(config).to(dev)
+    policy = Policy(config).to(dev, memory_format=MEMORY_FORMAT)
     optimizer = torch.optim.Adam(_parameter_groups(policy, recipe), lr=recipe.lr, **_adam_options(dev))
     total_steps = max(1, epochs * math.ceil(len(ds) / recipe.batch_size))
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=total_steps, eta_min=recipe.lr_min)
@@ -286,6 +303,7 @@ def _start(config, data, recipe: Recipe, epochs: int, eval_every: int, eval_epis
     if any(task[key] != default for key, default in TASK_DEFAULTS.items()):
         settings["validation_task"] = task
     autocast = autocast_dtype(recipe, dev)
+    settings["precision"] = PRECISION_NAMES[autocast]  # fp32 and bf16 runs are different runs: never resumed as each other
     scaler = torch.amp.GradScaler(dev.type, enabled=needs_grad_scaler(autocast))
     return _Run(recipe, epochs, eval_every, ds, dev, group, policy, optimizer, schedule, task, settings,
                 autocast, scaler)

@@ -95,16 +95,19 @@ def cached_demos(n: int = NOTEBOOK_DEMOS, seed: int = 0, image_size: tuple[int, 
 
 def cached_train(config, demos, recipe="notebook", epochs: int | None = None, seed: int = 0,
                  eval_every: int | None = None, eval_episodes: int = NOTEBOOK_EVAL_EPISODES,
-                 n_distractors: int = 1, device="auto"):  # device: train's, not in the hash
+                 n_distractors: int = 1, device="auto"):
     """:func:`labkit.training.train` into ``data/cache/train-<hash>/``: trained once, then loaded.
 
     ``config``: a name of :data:`labkit.policy.CONFIGS` or a ``PolicyConfig``; ``demos``: a
     :class:`labkit.DemoDataset`. The hash covers the config, the recipe, the epochs, the seed, the
-    evaluation settings and the demonstrations' own settings. Returns the ``TrainResult``.
+    evaluation settings, the demonstrations' own settings and the precision the run trains at
+    (``$LABKIT_PRECISION`` or the device's: an fp32 and a bf16 run are different runs); not the
+    device itself, so a run trained on a GPU loads on a CPU. Returns the ``TrainResult``.
     """
     from labkit.policy import PolicyConfig, get_config
     from labkit.progress import note
-    from labkit.training import resolve_schedule, train
+    from labkit.devices import resolve_device
+    from labkit.training import precision_name, resolve_schedule, train
 
     recipe, epochs, eval_every = resolve_schedule(recipe, epochs, eval_every)  # train's own defaults
     settings = {
@@ -113,6 +116,7 @@ def cached_train(config, demos, recipe="notebook", epochs: int | None = None, se
         "recipe": dataclasses.asdict(recipe), "epochs": epochs, "seed": int(seed), "eval_every": eval_every,
         "eval_episodes": int(eval_episodes), "n_distractors": int(n_distractors),
         "demos": {"settings": demos.meta.get("settings"), "episodes": int(demos.episodes)},
+        "precision": precision_name(recipe, resolve_device(device)),
     }
     folder = cache_folder("train", settings)
     note(f"{'loading' if (folder / 'history.json').exists() else 'training'} {shown(folder)}")
