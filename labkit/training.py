@@ -62,7 +62,8 @@ class Recipe:
 #: 7,000,000+, neither validation nor test): the fast recipe's last checkpoint succeeds in 191 of
 #: 200 after 5 epochs and 198 after 8. The notebook recipe's `ours`, trained in fp32 (no bf16) on
 #: 2 cores: 87/100 after 6 epochs, 93/100 after 7 (105 s of training), 92/100 after 8 (126 s);
-#: under bf16, 91/100 after 6. Seven keeps a student's fp32 training under two minutes.
+#: under bf16, 91/100 after 6 and 90/100 after 7. Seven keeps a student's fp32 training under two
+#: minutes on an AVX-512 CPU.
 FAST_EPOCHS = 8
 NOTEBOOK_EPOCHS = 7
 
