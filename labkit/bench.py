@@ -124,7 +124,8 @@ def bench_demos(n: int = 40, image_size: tuple[int, int] = (128, 256), n_distrac
 
 
 def matmul_gflops(size: int = 2048, dtype: str = "float32", repeats: int = 5) -> float:
-    """Median GFLOP/s of a size² matmul: the CPU's practical peak that training is compared with."""
+    """GFLOP/s of a size² matmul, the fastest of ``repeats``: the CPU's practical peak that training
+    is compared with (the fastest, not the median, so that a busy moment cannot lower the peak)."""
     import torch
 
     dt = getattr(torch, dtype)
@@ -135,7 +136,7 @@ def matmul_gflops(size: int = 2048, dtype: str = "float32", repeats: int = 5) ->
         start = time.perf_counter()
         a @ b
         times.append(time.perf_counter() - start)
-    return 2 * size**3 / statistics.median(times) / 1e9
+    return 2 * size**3 / min(times) / 1e9
 
 
 def _train_step(policy, optimizer, batch, bf16: bool) -> None:
