@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["DEVICE_NAMES", "AUTO_PICKS", "resolve_device", "available_devices", "describe"]
+__all__ = ["DEVICE_NAMES", "AUTO_PICKS", "resolve_device", "available_devices", "describe", "PRECISION_NAMES"]
 
 #: What ``--device`` takes (``cuda:N`` picks the N-th GPU).
 DEVICE_NAMES = ("auto", "cpu", "cuda", "mps")
@@ -72,9 +72,14 @@ def resolve_device(name: str | torch.device | None = "auto") -> torch.device:
     return device
 
 
+#: Names of the precisions a run trains at, by autocast dtype (None: no autocast, fp32 throughout);
+#: runs and the notebooks' cache record them (:func:`labkit.training.precision_name`).
+PRECISION_NAMES = {None: "fp32", torch.bfloat16: "bf16", torch.float16: "fp16"}
+
+
 def describe(device: torch.device, autocast: torch.dtype | None) -> str:
     """``"cpu (bf16 autocast)"``, ``"cuda (fp16 autocast, gradient scaling)"``, ``"mps (fp32)"``: what a run uses."""
     if autocast is None:
         return f"{device} (fp32)"
-    name = {torch.bfloat16: "bf16", torch.float16: "fp16"}.get(autocast, str(autocast).replace("torch.", ""))
+    name = PRECISION_NAMES.get(autocast, str(autocast).replace("torch.", ""))
     return f"{device} ({name} autocast{', gradient scaling' if autocast == torch.float16 else ''})"

@@ -33,7 +33,7 @@ import torch
 
 from labkit import distributed
 from labkit.atomic import write_text
-from labkit.devices import resolve_device
+from labkit.devices import PRECISION_NAMES, resolve_device
 from labkit.distributed import Group
 from labkit.evaluation import VALIDATION_SEED, evaluate
 from labkit.policy import CheckpointError, Policy, PolicyConfig, bc_loss, get_config, load_policy, normalize_pos
@@ -133,10 +133,6 @@ def autocast_dtype(recipe: Recipe, device: torch.device) -> torch.dtype | None:
     if device.type == "mps":
         return torch.float16
     return torch.bfloat16 if bf16_available(device) else None
-
-
-#: Names of :func:`autocast_dtype`'s answers, as runs and the notebooks' cache record them.
-PRECISION_NAMES = {None: "fp32", torch.bfloat16: "bf16", torch.float16: "fp16"}
 
 
 def precision_name(recipe: Recipe, device: torch.device) -> str:
