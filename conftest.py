@@ -1,7 +1,7 @@
 """Repository-wide pytest setup, so that ``pytest --nbval`` runs notebooks as they were recorded.
 
 Why: nbval compares each cell's fresh output with the stored one. The stored outputs come from
-``labkit.coursekit.execute_notebook``, which runs kernels in ``coursekit.notebook_env()``. nbval
+``labkit.course.coursekit.execute_notebook``, which runs kernels in ``coursekit.notebook_env()``. nbval
 starts its kernels with this process's environment, so the same pins go into ``os.environ`` here,
 at import time, before any kernel starts.
 

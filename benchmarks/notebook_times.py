@@ -3,7 +3,7 @@
 Usage: ``python benchmarks/notebook_times.py [NN ...]`` (default: every notebook of solutions/).
 
 Each notebook is executed the way ``python -m labkit notebooks --execute`` and ``pytest --nbval``
-run it (``labkit.coursekit.execute_notebook``), on a copy beside it (`solutions/.timing_NN_*.ipynb`), so the stored
+run it (``labkit.course.coursekit.execute_notebook``), on a copy beside it (`solutions/.timing_NN_*.ipynb`), so the stored
 outputs in the repository are not touched. "Cold" gives each notebook its own new, empty notebook
 cache (``$LABKIT_NOTEBOOK_CACHE``) and no ``data/notebook03_demos``: a student who opens that
 notebook first. "Warm" runs the same copy again on the cache the cold run filled. The size of that

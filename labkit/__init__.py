@@ -23,12 +23,12 @@ def _register() -> None:
 
 _register()
 
-#: Names imported on first use: labkit.demos needs torch, which `import labkit` (and every
+#: Names imported on first use: labkit.dataset needs torch, which `import labkit` (and every
 #: collection worker process) should not pay for (about 450 MiB and a second per process).
-_LAZY = {"collect_demos": "labkit.demos", "DemoDataset": "labkit.demos",
+_LAZY = {"collect_demos": "labkit.dataset", "DemoDataset": "labkit.dataset",
          "InstructionPanel": "labkit.widgets", "RolloutReplay": "labkit.widgets",  # ipywidgets, only when used
          "ObjectEmbedding": "labkit.embedding", "stack_frames": "labkit.stacking",
-         "LanguageEncoder": "labkit.language", "Policy": "labkit.policy", "load_policy": "labkit.policy",
+         "LanguageEncoder": "labkit.language", "Policy": "labkit.policy", "load_policy": "labkit.checkpoints",
          "train": "labkit.training", "evaluate": "labkit.evaluation"}
 
 
@@ -37,8 +37,11 @@ def __getattr__(name: str):
         import importlib
 
         return getattr(importlib.import_module(_LAZY[name]), name)
-    if name == "checks":  # the notebooks' exercise checks: labkit.checks.check_release_rule(my_fn)
+    if name == "checks":  # deprecated (labkit 0.8 drops it): the checks are labkit.course.checks
         import importlib
+        import warnings
 
+        warnings.warn("labkit.checks is deprecated and will be removed in labkit 0.8: use labkit.course.checks "
+                      "(from labkit.course import checks)", DeprecationWarning, stacklevel=2)
         return importlib.import_module("labkit.course.checks")
     raise AttributeError(f"module 'labkit' has no attribute {name!r}")

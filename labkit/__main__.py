@@ -17,53 +17,50 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 from pathlib import Path
 
+from labkit.argcheck import (MAX_SEED, Parser, SettingError, check_paths, cli_int, existing_file, existing_folder,
+                             output_file, output_folder, refuse)
+# torch-free modules every command may use (importing labkit already loads the simulator);
+# the commands that need torch, matplotlib or nbformat import those where they run
+from labkit.atomic import atomic_write, write_text
+from labkit.bench import bench_demos, bench_env, bench_train, print_env_bench, print_train_bench
+from labkit.catalog import InstructionError
+from labkit.demos import SettingsMismatchError, check_shard, collect
+from labkit.env import DEFAULT_IMAGE_SIZE_PX, IMAGE_SIDE_RANGE_PX, PutInEnv
+from labkit.evaluation import as_json, evaluate, summary_line
+from labkit.oracle import run_episode
+from labkit.progress import note
+from labkit.rollouts import DemoFormatError
+from labkit.shards import merge_shards
+from labkit.tasks import DEFAULT_DISTRACTORS, MAX_DISTRACTORS, Task, TaskError, add_distractors_option, add_task_options
+
+#: ``--seed``: a seed from 0 to 2**64 - 1 (what torch.manual_seed takes).
+_SEED = cli_int(0, MAX_SEED)
+#: A count of at least 1 (episodes, epochs, workers) and one of at least 0 (``--eval-every 0``: none).
+_COUNT, _COUNT_OR_NONE = cli_int(1), cli_int(0)
+
 
 def _image_size(text: str) -> tuple[int, int]:
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"image size is HEIGHTxWIDTH, e.g. 128x256, got {text!r}") from None
-    return h, w
+    """``HxW`` with each side in the env's range, e.g. 128x256."""
+    low, high = IMAGE_SIDE_RANGE_PX
+    sides = re.fullmatch(r"\s*([0-9]{1,5})\s*[xX]\s*([0-9]{1,5})\s*", text)
+    if sides is None or not all(low <= int(side) <= high for side in sides.groups()):
+        raise SettingError(f"image size is HEIGHTxWIDTH, each {low} to {high} pixels, e.g. 128x256, got {text!r}")
+    return int(sides[1]), int(sides[2])
 
 
-def _distractors(text: str) -> int | tuple[int, int]:
-    """``N`` or ``LOW-HIGH`` (a range drawn per episode)."""
-    try:
-        parts = [int(part) for part in text.split("-")]
-    except ValueError:
-        parts = []
-    if len(parts) == 1:
-        return parts[0]
-    if len(parts) == 2:
-        return parts[0], parts[1]
-    raise argparse.ArgumentTypeError(f"distractors is a count N or a range LOW-HIGH (e.g. 0-4), got {text!r}")
-
-
-def _task_options(parser: argparse.ArgumentParser, ranges: bool) -> None:
-    """What the episodes ask (labkit.tasks): distractors, look-alikes, wording, split."""
-    from labkit.tasks import DISTRACTOR_SAMPLERS, SPLITS, WORDINGS
-
-    parser.add_argument("--distractors", type=_distractors if ranges else int, default=1,
-                        help="distractors per scene, 0-4" + (", or a range LOW-HIGH drawn per episode" if ranges else "")
-                        + " (default: %(default)s)")
-    parser.add_argument("--lookalikes", action="store_const", const="lookalike", dest="distractor_sampler",
-                        default="random", help="distractors that share a color or a shape with the named object "
-                                               "or container")
-    parser.add_argument("--distractor-sampler", choices=DISTRACTOR_SAMPLERS, dest="distractor_sampler",
-                        help="random (default), lookalike (= --lookalikes), or mixed: either, even odds per episode")
-    parser.add_argument("--wording", default="template", metavar="|".join(WORDINGS) + "|SENTENCE",
-                        help="template (default): the paper's sentence; seen: the wordings training may use; "
-                             "held-out: wordings no training uses; or one of your own with {pick} and {place}, "
-                             "e.g. 'move the {pick} to the {place}'")
-    parser.add_argument("--split", choices=list(SPLITS), default="all",
-                        help="which object x container pairs the episodes ask for (default: all)")
+def _image_size_option(parser: argparse.ArgumentParser, help: str = "camera image size") -> None:
+    height, width = DEFAULT_IMAGE_SIZE_PX
+    parser.add_argument("--image-size", type=_image_size, default=DEFAULT_IMAGE_SIZE_PX, metavar="HxW",
+                        help=f"{help} (default: {height}x{width})")
 
 
 def _device(text: str):
     """``--device``: a torch device labkit.devices.resolve_device accepts and this machine has."""
+    # torch only where a command needs it: rollout and collect start without it
     from labkit.devices import resolve_device
 
     try:
@@ -73,6 +70,7 @@ def _device(text: str):
 
 
 def _device_option(parser: argparse.ArgumentParser, what: str) -> None:
+    # torch only where a command needs it: rollout and collect start without it
     from labkit.devices import AUTO_PICKS, DEVICE_NAMES
 
     parser.add_argument("--device", type=_device, default="auto", metavar="|".join(DEVICE_NAMES),
@@ -81,88 +79,85 @@ def _device_option(parser: argparse.ArgumentParser, what: str) -> None:
 
 def _note_device(device, recipe=None, processes: int = 1) -> None:
     """``device: cpu (bf16 autocast)`` on stderr, once (it varies by machine): what a command runs on."""
+    # torch only where a command needs it: rollout and collect start without it
     from labkit.devices import describe
-    from labkit.progress import note
 
     autocast = None
     if recipe is not None:
+        # torch only where a command needs it: rollout and collect start without it
         from labkit.training import autocast_dtype, get_recipe
 
         autocast = autocast_dtype(get_recipe(recipe), device)
     note(f"device: {describe(device, autocast)}" + (f", {processes} processes" if processes > 1 else ""))
 
 
-def _task_kwargs(args: argparse.Namespace) -> dict:
-    return {"distractor_sampler": args.distractor_sampler, "wording": args.wording, "split": args.split}
-
-
 def _config_names() -> list[str]:
+    # torch only where a command needs it: rollout and collect start without it
     from labkit.policy import CONFIGS
 
     return list(CONFIGS)
 
 
 def _recipe_names() -> list[str]:
+    # torch only where a command needs it: rollout and collect start without it
     from labkit.training import RECIPES
 
     return list(RECIPES)
 
 
 def _generalization_rows() -> tuple[str, ...]:
+    # torch only where a command needs it: rollout and collect start without it
     from labkit.generalization import ROW_NAMES
 
     return ROW_NAMES
 
 
 def _table2_rows() -> tuple[str, ...]:
+    # torch only where a command needs it: rollout and collect start without it
     from labkit.experiment import TABLE2_ROWS
 
     return TABLE2_ROWS
 
 
 def _bench(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="python -m labkit bench", description="Print speed figures.")
+    parser = Parser(prog="python -m labkit bench", description="Print speed figures.")
     parser.add_argument("what", choices=["env", "demos", "train"],
                         help="env: reset, step, render and episode times and the pybullet build; demos: collection speed, 1 and 2 workers; "
                              "train: samples/s of the paper, cpu and fast recipes and their share of the matmul peak")
-    parser.add_argument("--episodes", type=int, default=20, help="episodes (demos: kept per worker setting)")
-    parser.add_argument("--image-size", type=_image_size, default=(128, 256), metavar="HxW")
-    parser.add_argument("--distractors", type=int, default=1)
+    parser.add_argument("--episodes", type=_COUNT, default=20, help="episodes (demos: kept per worker setting)")
+    _image_size_option(parser)
+    parser.add_argument("--distractors", type=cli_int(0, MAX_DISTRACTORS), default=DEFAULT_DISTRACTORS,
+                        help=f"distractors per scene, 0-{MAX_DISTRACTORS} (default: %(default)s)")
     parser.add_argument("--config", default="ours", choices=_config_names())
     args = parser.parse_args(argv)
     if args.what == "train":
-        from labkit.bench import bench_train, print_train_bench
-
         print_train_bench(bench_train(args.config), args.config)
         return 0
+    task = Task(n_distractors=args.distractors)  # a count the option's range already holds
     if args.what == "demos":
-        from labkit.bench import bench_demos
-
-        bench_demos(args.episodes, args.image_size, args.distractors)
+        bench_demos(args.episodes, args.image_size, task)
         return 0
-    from labkit.bench import bench_env, print_env_bench
 
-    print_env_bench(bench_env(args.episodes, args.image_size, args.distractors), args.image_size)
+    print_env_bench(bench_env(args.episodes, args.image_size, task), args.image_size)
     return 0
 
 
 def _rollout(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="python -m labkit rollout",
         description="Run the oracle on one episode, headless: print each action, save a film strip.",
     )
     parser.add_argument("--instruction", help="e.g. 'put the cyan star into the pink pan' (default: sampled)")
-    parser.add_argument("--seed", type=int, default=0)
-    _task_options(parser, ranges=False)
-    parser.add_argument("--image-size", type=_image_size, default=(128, 256), metavar="HxW")
-    parser.add_argument("--save", metavar="PNG", help="write both views of every step as a film strip")
+    parser.add_argument("--seed", type=_SEED, default=0)
+    add_task_options(parser, ranges=False)
+    _image_size_option(parser)
+    parser.add_argument("--save", metavar="PNG",
+                        help="write both views of every step as a film strip (.png unless another format's suffix)")
     args = parser.parse_args(argv)
-    from labkit.catalog import InstructionError
-    from labkit.env import PutInEnv
-    from labkit.oracle import run_episode
+    check_paths(parser, args, save=_film_path)
 
     try:
-        env = PutInEnv(n_distractors=args.distractors, image_size=args.image_size, **_task_kwargs(args))
+        env = PutInEnv(task=Task.from_cli(args), image_size=args.image_size)
         options = {"instruction": args.instruction} if args.instruction else None
         observations, actions, infos = run_episode(env, seed=args.seed, options=options)
     except (InstructionError, ValueError) as error:
@@ -175,22 +170,40 @@ def _rollout(argv: list[str]) -> int:
         print(f"action {t}: pos ({pos}) m, release {action['release']} -> holding {info['holding']}, "
               f"{info['physics_steps']} physics steps")
     if args.save:
+        # matplotlib only for --save: the episode itself runs without it
         import matplotlib
 
         matplotlib.use("Agg")
+        # matplotlib only for --save: the episode itself runs without it
         from labkit import viz
 
-        viz.film_strip(observations, view="both", title=infos[0]["instruction"]).savefig(args.save, dpi=100)
+        with atomic_write(args.save) as file:
+            viz.film_strip(observations, view="both", title=infos[0]["instruction"]).savefig(
+                file, format=args.save.suffix[1:].lower(), dpi=100)
         print(f"film strip: {args.save}")
     env.close()
     print(f"success: {infos[-1]['success']}")
     return 0
 
 
+def _film_path(text: str, name: str = "save") -> Path:
+    """``--save``: a file in a writable folder, its suffix a format matplotlib writes (none: .png, as matplotlib adds)."""
+    # matplotlib only for --save: the episode itself runs without it
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    if Path(text).is_dir():
+        output_file(text, name)  # refused: a folder
+    path = Path(text) if Path(text).suffix else Path(f"{text}.png")
+    formats = FigureCanvasBase.get_supported_filetypes()
+    if path.suffix[1:].lower() not in formats:
+        said = f"{name} must" if name else "must"
+        raise SettingError(f"{said} end in the suffix of a format matplotlib writes ({', '.join(sorted(formats))}), "
+                           f"got {str(text)!r}")
+    return output_file(path, name)
+
+
 def _shard(text: str) -> tuple[int, int]:
     """``K/N`` -> (K, N), with 0 <= K < N."""
-    from labkit.demos import check_shard
-
     try:
         return check_shard(tuple(int(part) for part in text.split("/", 1)) if text.count("/") == 1 else None)
     except ValueError:
@@ -198,88 +211,111 @@ def _shard(text: str) -> tuple[int, int]:
 
 
 def _collect(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="python -m labkit collect",
         description="Algorithm 1: keep N successful oracle episodes in a folder. Run it again on the "
         "same folder with the same settings to resume an interrupted run.")
-    parser.add_argument("--n", type=int, default=1000, help="successful episodes to keep (default: %(default)s)")
+    parser.add_argument("--n", type=_COUNT, default=1000, help="successful episodes to keep (default: %(default)s)")
     parser.add_argument("--out", default="data/demos", help="dataset folder (default: %(default)s)")
-    parser.add_argument("--workers", type=int, default=1, help="processes (default: %(default)s)")
-    parser.add_argument("--seed", type=int, default=0, help="attempt k uses a seed from (seed, k) (default: %(default)s)")
-    _task_options(parser, ranges=True)
-    parser.add_argument("--image-size", type=_image_size, default=(128, 256), metavar="HxW",
-                        help="camera image size (default: 128x256)")
+    parser.add_argument("--workers", type=_COUNT, default=1, help="processes (default: %(default)s)")
+    parser.add_argument("--seed", type=_SEED, default=0, help="attempt k uses a seed from (seed, k) (default: %(default)s)")
+    add_task_options(parser, ranges=True)
+    _image_size_option(parser)
     parser.add_argument("--shard", type=_shard, default=(0, 1), metavar="K/N",
                         help="collect only shard K of N (attempts K, K+N, ...), e.g. one job of a Slurm array")
     parser.add_argument("--merge", nargs="+", metavar="FOLDER",
                         help="join the folders of shards 0..N-1 into --out instead of collecting")
     args = parser.parse_args(argv)
-    from labkit.demos import DemoFormatError, SettingsMismatchError, collect
-    from labkit.shards import merge_shards
+    check_paths(parser, args, out=output_folder, merge=existing_folder)
 
     try:
+        task = Task.from_cli(args)  # refused before any work, merging included
         if args.merge:
             print(f"merged {len(args.merge)} shards into {merge_shards(args.merge, args.out)}")
         else:
-            collect(args.out, args.n, seed=args.seed, workers=args.workers, n_distractors=args.distractors,
-                    image_size=args.image_size, shard=args.shard, **_task_kwargs(args))
+            collect(args.out, args.n, seed=args.seed, workers=args.workers, task=task, image_size=args.image_size,
+                    shard=args.shard)
     except (SettingsMismatchError, DemoFormatError, FileExistsError, FileNotFoundError, ValueError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 1
+        return refuse(error)
     return 0
 
 
 def _notebooks(argv: list[str]) -> int:
+    # nbformat and nbclient only for the notebooks command
     from labkit.course import coursekit
 
     return coursekit.main(argv)
 
 
 def _train(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="python -m labkit train",
-                                     description="Behavioural cloning on collected demonstrations (resumes in --out).")
+    # torch only where a command needs it: rollout and collect start without it
+    from labkit.training import DEFAULT_RECIPE
+
+    parser = Parser(prog="python -m labkit train",
+                    description="Behavioural cloning on collected demonstrations (resumes in --out).")
     parser.add_argument("--data", required=True, help="a folder written by `python -m labkit collect`")
     parser.add_argument("--config", required=True, choices=_config_names())
-    parser.add_argument("--out", required=True, help="run folder: last.pt, best.pt, history.json")
-    parser.add_argument("--recipe", default="fast", choices=_recipe_names(),
-                        help="fast (default): minutes on a laptop; paper: §5.2 as published (a GPU job)")
-    parser.add_argument("--epochs", type=int, help="default: the recipe's")
-    parser.add_argument("--eval-every", type=int, help="epochs between validation rollouts (0: none)")
-    parser.add_argument("--eval-episodes", type=int, default=40)
-    parser.add_argument("--distractors", type=_distractors,
-                        help="distractors of the validation rollouts (default: what the data's episodes had)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", required=True,
+                        help="run folder: last.pt, best.pt (with validation rollouts), history.json")
+    parser.add_argument("--recipe", default=DEFAULT_RECIPE, choices=_recipe_names(),
+                        help=f"{DEFAULT_RECIPE} (default): minutes on a laptop; paper: §5.2 as published (a GPU job)")
+    parser.add_argument("--epochs", type=_COUNT, help="at least 1 (default: the recipe's)")
+    parser.add_argument("--eval-every", type=_COUNT_OR_NONE,
+                        help="epochs between validation rollouts (0: none, and no best.pt; default: the recipe's)")
+    parser.add_argument("--eval-episodes", type=_COUNT, default=40)
+    add_distractors_option(parser, ranges=True, default=None,
+                           help="distractors of the validation rollouts, N or LOW-HIGH (default: what the data's "
+                                "episodes had)")
+    parser.add_argument("--seed", type=_SEED, default=0)
     _device_option(parser, "training")
     args = parser.parse_args(argv)
+    check_paths(parser, args, data=existing_folder, out=output_folder)
+    # torch only where a command needs it: rollout and collect start without it
+    from labkit.checkpoints import CheckpointError
     from labkit.training import train
 
+    try:
+        if args.distractors is not None:
+            Task(n_distractors=args.distractors)  # the count alone, before any data is read (train: with its split)
+    except TaskError as error:
+        return refuse(error)
     if os.environ.get("RANK", "0") == "0":
         _note_device(args.device, args.recipe, int(os.environ.get("WORLD_SIZE", "1")))
-    result = train(args.config, args.data, epochs=args.epochs, eval_every=args.eval_every,
-                   eval_episodes=args.eval_episodes, seed=args.seed, out=args.out, recipe=args.recipe,
-                   device=args.device, n_distractors=args.distractors)
+    try:  # train checks every setting (and a resumed run's) before it trains: these come before any epoch
+        result = train(args.config, args.data, epochs=args.epochs, eval_every=args.eval_every,
+                       eval_episodes=args.eval_episodes, seed=args.seed, out=args.out, recipe=args.recipe,
+                       device=args.device, n_distractors=args.distractors)
+    except (SettingError, TaskError, CheckpointError, DemoFormatError, FileNotFoundError) as error:
+        return refuse(error)
     if os.environ.get("RANK", "0") != "0":  # under torchrun only rank 0 speaks (labkit.distributed)
         return 0
     for epoch, rate in result.success_history:
         print(f"epoch {epoch}: validation success {rate:.2f}")
-    print(f"checkpoints: {Path(args.out) / 'last.pt'}, {Path(args.out) / 'best.pt'}")
+    written = [path for path in (args.out / "last.pt", args.out / "best.pt") if path.exists()]  # best.pt: once validated
+    print(f"checkpoints: {', '.join(map(str, written))}")
     return 0
 
 
 def _evaluate(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="python -m labkit evaluate",
-                                     description="Roll a trained policy out; the last line is its success rate.")
+    parser = Parser(prog="python -m labkit evaluate",
+                    description="Roll a trained policy out; the last line is its success rate.")
     parser.add_argument("--checkpoint", required=True)
-    parser.add_argument("--episodes", type=int, default=100)
-    parser.add_argument("--seed", type=int, default=1234, help="episodes use seeds S, S+1, ...")
-    _task_options(parser, ranges=False)
-    parser.add_argument("--json", metavar="OUT", help="also write the result as JSON")
+    parser.add_argument("--episodes", type=_COUNT, default=100)
+    parser.add_argument("--seed", type=_SEED, default=1234, help="episodes use seeds S, S+1, ...")
+    add_task_options(parser, ranges=False)
+    parser.add_argument("--json", metavar="OUT",
+                        help="also write the result as JSON (atomically; its folder must exist)")
     _device_option(parser, "the policy")
     args = parser.parse_args(argv)
+    check_paths(parser, args, json=output_file)
     import json
 
-    from labkit.evaluation import as_json, evaluate, summary_line
-    from labkit.policy import CheckpointError, load_policy
+    try:
+        task = Task.from_cli(args)
+    except ValueError as error:  # a TaskError
+        return refuse(error)
+    # torch only where a command needs it: rollout and collect start without it
+    from labkit.checkpoints import CheckpointError, load_policy
 
     try:
         policy = load_policy(args.checkpoint)
@@ -288,57 +324,73 @@ def _evaluate(argv: list[str]) -> int:
         return 2
     _note_device(args.device)
     try:
-        result = evaluate(policy, episodes=args.episodes, seed=args.seed, n_distractors=args.distractors,
-                          keep_rollouts=False, device=args.device, **_task_kwargs(args))
+        result = evaluate(policy, episodes=args.episodes, seed=args.seed, task=task, keep_rollouts=False,
+                          device=args.device)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     if args.json:
-        from labkit.atomic import write_text
-
         write_text(args.json, json.dumps(as_json(result), indent=1) + "\n")
     print(summary_line(result))
     return 0
 
 
 def _experiment(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="python -m labkit experiment",
-                                     description="table2: reproduce the paper's Table 2 (collect or reuse 1000 demos, "
-                                                 "train and test every row, write data/results/table2.json). "
-                                                 "generalization: train `ours` for crowded tables, look-alikes and "
-                                                 "other wordings, and on splits that hold combinations out; test "
-                                                 "100 held-out episodes per row (data/results/generalization.json).")
+    # torch only where a command needs it: rollout and collect start without it
+    from labkit.training import DEFAULT_RECIPE
+
+    parser = Parser(prog="python -m labkit experiment",
+                    description="table2: reproduce the paper's Table 2 (collect or reuse 1000 demos, "
+                                "train and test every row, write data/results/table2.json). "
+                                "generalization: train `ours` for crowded tables, look-alikes and "
+                                "other wordings, and on splits that hold combinations out; test "
+                                "100 held-out episodes per row (data/results/generalization.json).")
     parser.add_argument("what", choices=["table2", "generalization"])
-    parser.add_argument("--recipe", default="fast", choices=_recipe_names(), help="table2 only")
-    parser.add_argument("--epochs", type=int, help="table2: default the recipe's")
-    parser.add_argument("--eval-every", type=int, help="table2: epochs between validation rollouts (default: the recipe's)")
+    parser.add_argument("--recipe", choices=_recipe_names(), help=f"table2 only (default: {DEFAULT_RECIPE})")
+    parser.add_argument("--epochs", type=_COUNT, help="table2: default the recipe's")
+    parser.add_argument("--eval-every", type=_COUNT_OR_NONE,
+                        help="table2: epochs between validation rollouts (0: none; default: the recipe's)")
     parser.add_argument("--rows", help="comma-separated (default: every row; table2: "
                                        f"{','.join(_table2_rows())}; generalization: {','.join(_generalization_rows())})")
     parser.add_argument("--demos", help="table2: demonstration folder (default: data/demos_64x128 for the fast recipe, "
                                         "data/demos at 128x256)")
     parser.add_argument("--baseline", metavar="CHECKPOINT",
                         help="generalization: also test this checkpoint on the rows of the robust run")
-    parser.add_argument("--results", default="data/results")
+    parser.add_argument("--results", default="data/results", help="results folder (default: %(default)s)")
     parser.add_argument("--runs", help="training run folders (default: runs/table2 or runs/generalization)")
-    parser.add_argument("--workers", type=int, default=2, help="collection processes (default: %(default)s)")
+    parser.add_argument("--workers", type=_COUNT, default=2, help="collection processes (default: %(default)s)")
     _device_option(parser, "training")
     args = parser.parse_args(argv)
-    from labkit.training import DEFAULT_RECIPE
+    args.runs = args.runs or f"runs/{args.what}"  # the default's folder is checked too
+    check_paths(parser, args, demos=output_folder, baseline=existing_file, results=output_folder, runs=output_folder)
+    other = {"table2": ("baseline",), "generalization": ("recipe", "epochs", "eval_every", "demos")}[args.what]
+    given = [f"--{name.replace('_', '-')}" for name in other if getattr(args, name) is not None]
+    if given:
+        return refuse(f"{', '.join(given)}: not an option of experiment {args.what} (see --help)")
+    if args.baseline is not None:
+        # torch only where a command needs it: rollout and collect start without it
+        from labkit.checkpoints import CheckpointError, load_policy
 
-    _note_device(args.device, args.recipe if args.what == "table2" else DEFAULT_RECIPE)  # generalization: the default's
+        try:
+            load_policy(args.baseline)  # a checkpoint it can test, known before hours of training
+        except CheckpointError as error:
+            return refuse(error)
+    _note_device(args.device, args.recipe or DEFAULT_RECIPE)
     rows = tuple(r.strip() for r in args.rows.split(",") if r.strip()) if args.rows else None
     try:
         if args.what == "generalization":
+            # torch only where a command needs it: rollout and collect start without it
             from labkit.generalization import ROW_NAMES, format_results, run_generalization
 
-            table = run_generalization(results=args.results, runs=args.runs or "runs/generalization",
+            table = run_generalization(results=args.results, runs=args.runs,
                                        rows=rows or ROW_NAMES, workers=args.workers, baseline=args.baseline,
                                        device=args.device)
             print(format_results(table))
             return 0
+        # torch only where a command needs it: rollout and collect start without it
         from labkit.experiment import TABLE2_ROWS, format_table, run_table2
 
-        table = run_table2(demos=args.demos, results=args.results, runs=args.runs or "runs/table2",
+        table = run_table2(demos=args.demos, results=args.results, runs=args.runs,
                            recipe=args.recipe, epochs=args.epochs, eval_every=args.eval_every, workers=args.workers,
                            rows=rows or TABLE2_ROWS, device=args.device)
     except (ValueError, FileNotFoundError) as error:

@@ -1,4 +1,4 @@
-"""Atomic writes: a reader (or a crash) never sees a half-written file.
+"""Atomic writes: a reader (or a crash) never sees a half-written file; JSON read back with care.
 
 Every file labkit writes — assets, episodes, checkpoints, histories, notebooks —
 goes through :func:`atomic_write`: the bytes go to a temporary file in the same
@@ -12,11 +12,16 @@ checkpoint or episode into ``\r\n``), and text is written with ``\n`` line ends,
 ``os.linesep``. On Windows ``os.replace`` fails while another program (a reader, an editor,
 antivirus, a sync client) has the target open; it is retried a few times
 (:data:`REPLACE_RETRY_DELAYS_S`), then :class:`PermissionError` names the file.
+
+What labkit wrote as JSON (results tables, explanations) it reads back through :func:`read_json`,
+which answers a folder, a huge file or broken bytes with one error that names the file and says
+what to do, instead of a decoder's traceback.
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import time
 import uuid
@@ -75,3 +80,31 @@ def write_text(path: str | os.PathLike, text: str) -> None:
     """Write a text file atomically (UTF-8)."""
     with atomic_write(path, "w", encoding="utf-8") as file:
         file.write(text)
+
+
+#: Largest JSON file labkit reads back (results, explanations, run records): far above any it writes.
+MAX_JSON_BYTES = 64 * 2**20
+
+
+class UnreadableFileError(ValueError):
+    """A file that labkit wrote, read back, that is not what labkit writes there: named, with what to do."""
+
+
+def read_json(path: str | os.PathLike, what: str, fix: str) -> object:
+    """The JSON value in ``path``, a file labkit wrote (``what`` names it in errors; ``fix`` says what to do).
+
+    Refused with :class:`UnreadableFileError`, never a raw decoding error: a folder or other
+    non-file, a file over :data:`MAX_JSON_BYTES`, bytes that are not UTF-8 JSON (empty, cut off,
+    nested beyond Python's recursion limit). A missing file is :class:`FileNotFoundError`.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no {what} at {path}: {fix}")
+    if not path.is_file():
+        raise UnreadableFileError(f"{path} is not a file, so not a {what}: {fix}")
+    if path.stat().st_size > MAX_JSON_BYTES:
+        raise UnreadableFileError(f"{path} is larger than any {what} ({MAX_JSON_BYTES // 2**20} MiB): {fix}")
+    try:
+        return json.loads(path.read_bytes().decode("utf-8"))
+    except (UnicodeDecodeError, ValueError, RecursionError) as error:
+        raise UnreadableFileError(f"{path} is not a readable {what} ({error.__class__.__name__}): {fix}") from None

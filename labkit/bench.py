@@ -10,8 +10,9 @@ from __future__ import annotations
 import statistics
 import time
 
-from labkit.env import PutInEnv
+from labkit.env import DEFAULT_IMAGE_SIZE_PX, PutInEnv
 from labkit.oracle import Oracle
+from labkit.tasks import Task, resolve_task
 
 
 #: The distributions that provide the ``pybullet`` module: the official build, and the fork with
@@ -49,9 +50,10 @@ def _median_ms(samples: list[float]) -> float:
     return 1000.0 * statistics.median(samples)
 
 
-def bench_env(episodes: int = 20, image_size: tuple[int, int] = (128, 256), n_distractors: int = 1) -> dict[str, float]:
-    """Median seconds of each part of an oracle episode, over ``episodes`` seeded episodes."""
-    env = PutInEnv(n_distractors=n_distractors, image_size=image_size)
+def bench_env(episodes: int = 20, image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE_PX,
+              task: Task | None = None) -> dict[str, float]:
+    """Median seconds of each part of an oracle episode, over ``episodes`` seeded episodes of ``task`` (default: Task)."""
+    env = PutInEnv(task=resolve_task(task), image_size=image_size)
     resets, steps, renders, episode_s = [], [], [], []
     for seed in range(episodes):
         oracle = Oracle(env, seed=seed)
@@ -92,9 +94,9 @@ def print_env_bench(result: dict[str, float], image_size: tuple[int, int]) -> No
     print(f"episode {result['episode_ms']:7.1f} ms   (target <= 500 ms): reset + 4 actions + 5 observations{build}")
 
 
-def bench_demos(n: int = 40, image_size: tuple[int, int] = (128, 256), n_distractors: int = 1,
+def bench_demos(n: int = 40, image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE_PX, task: Task | None = None,
                 workers: tuple[int, ...] = (1, 2)) -> dict[int, dict[str, float]]:
-    """Collect ``n`` demos into a temporary folder with each worker count; print demos/s and memory.
+    """Collect ``n`` demos of ``task`` into a temporary folder with each worker count; print demos/s and memory.
 
     Includes everything a real run pays for (worker start-up, rendering, compression, fsync);
     ``demos/s`` counts kept episodes over the wall time of the whole ``collect_demos`` call.
@@ -102,18 +104,18 @@ def bench_demos(n: int = 40, image_size: tuple[int, int] = (128, 256), n_distrac
     import tempfile
     from pathlib import Path
 
-    from labkit.demos import collect
+    from labkit.demos import collect  # `bench demos` only: `bench env` and the physics-hash test stay light
 
+    task = resolve_task(task)
     results = {}
     for w in workers:
         with tempfile.TemporaryDirectory(ignore_cleanup_errors=True) as tmp:
-            summary = collect(Path(tmp) / "demos", n, workers=w, n_distractors=n_distractors,
-                              image_size=image_size)
+            summary = collect(Path(tmp) / "demos", n, workers=w, task=task, image_size=image_size)
             size_mib = sum(f.stat().st_size for f in (Path(tmp) / "demos").iterdir()) / 2**20
         results[w] = {"demos_per_s": summary.demos_per_s, "seconds": summary.seconds,
                       "peak_rss_mib": max(summary.worker_peak_rss_mib), "mib_per_demo": size_mib / n}
     h, w_ = image_size
-    print(f"demo collection benchmark at {h}x{w_}, {n} demos per run, {n_distractors} distractor(s)")
+    print(f"demo collection benchmark at {h}x{w_}, {n} demos per run, {task.n_distractors} distractor(s)")
     for w, r in results.items():
         print(f"workers {w}: {r['demos_per_s']:5.2f} demos/s ({r['seconds']:.1f} s; 1000 demos in "
               f"{1000 / r['demos_per_s'] / 60:.1f} min), peak RSS per worker {r['peak_rss_mib']:.0f} MiB, "
@@ -126,7 +128,7 @@ def bench_demos(n: int = 40, image_size: tuple[int, int] = (128, 256), n_distrac
 def matmul_gflops(size: int = 2048, dtype: str = "float32", repeats: int = 5) -> float:
     """GFLOP/s of a size² matmul, the fastest of ``repeats``: the CPU's practical peak that training
     is compared with (the fastest, not the median, so that a busy moment cannot lower the peak)."""
-    import torch
+    import torch  # torch for `bench train` only: `bench env` and the physics-hash test import bench without it
 
     dt = getattr(torch, dtype)
     a, b = torch.randn(size, size).to(dt), torch.randn(size, size).to(dt)
@@ -140,6 +142,7 @@ def matmul_gflops(size: int = 2048, dtype: str = "float32", repeats: int = 5) ->
 
 
 def _train_step(policy, optimizer, batch, bf16: bool) -> None:
+    # torch for `bench train` only: `bench env` and the physics-hash test import bench without it
     import torch
 
     from labkit.policy import bc_loss
@@ -155,7 +158,7 @@ def _train_step(policy, optimizer, batch, bf16: bool) -> None:
 def _random_batch(config, batch_size: int, shrunk: bool) -> dict:
     """A batch of the shapes training feeds: images already shrunk to the network's size (as
     :meth:`labkit.DemoDataset.batch` gives them) or at the observation size."""
-    import torch
+    import torch  # torch for `bench train` only: `bench env` and the physics-hash test import bench without it
 
     gen = torch.Generator().manual_seed(0)
     b, n = batch_size, config.frames
@@ -177,6 +180,7 @@ def bench_train(config: str = "ours", recipes: tuple[str, ...] = ("paper", "cpu"
     precision (``$LABKIT_PRECISION`` overrides it), memory format and optimizer (fused Adam with
     the keypoints' own learning rate); the first two steps are warm-up. FLOPs per step come from torch's own counter.
     """
+    # torch for `bench train` only: `bench env` and the physics-hash test import bench without it
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 

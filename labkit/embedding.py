@@ -12,6 +12,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from labkit.argcheck import positive_int
 from labkit.catalog import NUM_SEMANTIC_IDS
 
 #: Embedding size D of the seed's configuration.
@@ -23,8 +24,7 @@ class ObjectEmbedding(nn.Module):
 
     def __init__(self, num_ids: int = NUM_SEMANTIC_IDS, dim: int = DEFAULT_EMBEDDING_DIM) -> None:
         super().__init__()
-        if num_ids < 1 or dim < 1:
-            raise ValueError(f"num_ids and dim must be positive, got num_ids={num_ids}, dim={dim}")
+        positive_int(num_ids, "num_ids"), positive_int(dim, "dim")
         self.num_ids, self.dim = num_ids, dim
         self.table = nn.Embedding(num_ids, dim)
 

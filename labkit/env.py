@@ -27,6 +27,7 @@ import numpy as np
 from gymnasium import spaces
 
 from labkit import catalog, tasks
+from labkit.argcheck import positive_int
 from labkit.assets import TABLE_X_RANGE_M, TABLE_Y_RANGE_M, AssetLibrary, ShapeInfo, asset_library
 from labkit.catalog import Instruction, Item
 from labkit.kinematics import HOME_JOINTS_RAD, ROBOT_BASE_POSE, inverse_kinematics
@@ -62,9 +63,14 @@ PLACEMENT_GAP_M = 0.015
 PLACEMENT_TRY_BUDGET = 200
 #: Whole-layout restarts after the first attempt fails, before the grid fallback (a count, never a time).
 LAYOUT_RESTART_BUDGET = 8
-MAX_DISTRACTORS = 4
+#: Most distractors per scene (the limit is labkit.tasks'; _check_fits proves the table holds them).
+MAX_DISTRACTORS = tasks.MAX_DISTRACTORS
 #: The object to move and the container are in every scene, beside the distractors.
 TASK_ITEM_COUNT = 2
+#: The cameras' image size (height, width) in pixels unless asked otherwise: the paper's 128×256.
+DEFAULT_IMAGE_SIZE_PX = (128, 256)
+#: The smallest and the largest image side (height or width) in pixels the env renders.
+IMAGE_SIDE_RANGE_PX = (16, 1024)
 
 PHYSICS_HZ = 240
 #: Joint speed of the straight-line joint-space motion of a move.
@@ -293,13 +299,13 @@ def env_spaces(image_size: tuple[int, int]) -> tuple[spaces.Dict, spaces.Dict]:
 def _check_env_settings(image_size: Any, action_budget: Any, move_step_budget: Any, render_mode: Any) -> None:
     """Refuse, with what is valid, an env setting :class:`PutInEnv` cannot run with."""
     height, width = image_size
-    if not (16 <= height <= 1024 and 16 <= width <= 1024):
-        raise ValueError(f"image_size is (height, width), each 16..1024 pixels, got {image_size!r}")
+    low, high = IMAGE_SIDE_RANGE_PX
+    if not (low <= height <= high and low <= width <= high):
+        raise ValueError(f"image_size is (height, width), each {low}..{high} pixels, got {image_size!r}")
     if render_mode not in (None, "rgb_array"):
         raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
     for name, value in (("action_budget", action_budget), ("move_step_budget", move_step_budget)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-            raise ValueError(f"{name} must be a positive integer (a count, never a time), got {value!r}")
+        positive_int(value, f"{name} (a count, never a time)")
 
 
 def sample_layout(items: list[Item], radii_m: list[float], grid_pitch_m_: float,
@@ -441,34 +447,38 @@ class PutInEnv(gym.Env):
     What each episode asks (:mod:`labkit.tasks`): ``n_distractors`` (a count, or a ``(low, high)``
     range drawn per episode), ``distractor_sampler`` ("random", "lookalike", "mixed"), ``wording``
     ("template", "seen", "held-out") and ``split`` (which object × container pairs, see
-    :data:`labkit.tasks.SPLITS`). ``info["instruction"]`` is the sentence as said.
+    :data:`labkit.tasks.SPLITS`), or all four as one ``task`` (:class:`labkit.tasks.Task`, not both);
+    ``env.task`` is the Task they make. ``info["instruction"]`` is the sentence as said.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
 
     def __init__(
         self,
-        n_distractors: int | tuple[int, int] = 1,
-        image_size: tuple[int, int] = (128, 256),
+        n_distractors: int | tuple[int, int] | None = None,
+        image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE_PX,
         action_budget: int = DEFAULT_ACTION_BUDGET,
         move_step_budget: int = 480,
         render_mode: str | None = None,
-        distractor_sampler: str = "random",
-        wording: str = "template",
-        split: str = "all",
+        distractor_sampler: str | None = None,
+        wording: str | None = None,
+        split: str | None = None,
+        task: tasks.Task | None = None,
     ) -> None:
-        n_distractors = tasks.check_task_settings(n_distractors, distractor_sampler, wording, split, MAX_DISTRACTORS)
+        # the four task settings (None: the default, 1, "random", "template", "all") or a whole task
+        self.task = tasks.resolve_task(task, n_distractors=n_distractors, distractor_sampler=distractor_sampler,
+                                       wording=wording, split=split)
         _check_env_settings(image_size, action_budget, move_step_budget, render_mode)
         height, width = image_size
-        self.n_distractors = n_distractors  # a count, or a (low, high) range drawn per episode
-        self.distractor_sampler, self.wording, self.split = distractor_sampler, wording, split
+        self.n_distractors = self.task.n_distractors  # a count, or a (low, high) range drawn per episode
+        self.distractor_sampler, self.wording, self.split = self.task.distractor_sampler, self.task.wording, self.task.split
         self.image_size = (int(height), int(width))
         self.action_budget = int(action_budget)
         self.move_step_budget = int(move_step_budget)
         self.render_mode = render_mode
         self.assets: AssetLibrary = asset_library()
         self._grid_pitch_m = grid_pitch_m(max(self.assets.shapes[shape].radius_m for _, shape in catalog.ITEMS))
-        self._check_fits(n_distractors[1] if isinstance(n_distractors, tuple) else n_distractors)
+        self._check_fits(self.task.distractor_range[1])
         self._layout_restarts = 0
 
         self.observation_space, self.action_space = env_spaces(self.image_size)

@@ -1,21 +1,22 @@
-"""One demonstration episode: its file format, and the process that rolls attempts out.
+"""One demonstration attempt: its seed, its file's name, whether it is kept, and the process that rolls attempts out.
 
 Kept apart from :mod:`labkit.demos` so that a collection worker imports numpy and pybullet but
-not torch (about 450 MiB less memory and a second less start-up per worker process). The format
-is described for people in ``data/README.md``; :data:`EPISODE_ARRAYS` is its definition here.
+not torch (about 450 MiB less memory and a second less start-up per worker process). The file
+format is :mod:`labkit.rollouts`' (:data:`labkit.rollouts.EPISODE_ARRAYS`, described for people in
+``data/README.md``), the one every saved episode has.
 """
 
 from __future__ import annotations
 
 import contextlib
-import io
+import multiprocessing.connection
 import multiprocessing.context
 import os
 import re
 import signal
 import sys
 import threading
-import zipfile
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -27,43 +28,12 @@ try:
 except ImportError:  # Windows has no resource module: peak_rss_mib asks the Win32 API instead
     resource = None
 
-from labkit.atomic import atomic_write
 from labkit.env import PutInEnv
-from labkit.oracle import ACTIONS_PER_EPISODE, run_episode
+from labkit.oracle import run_episode
+from labkit.rollouts import ACTIONS_PER_EPISODE, episode_arrays, write_npz_atomic
 
-#: Version of the on-disk format (data/README.md); bump it when a file's layout changes.
-FORMAT_VERSION = 1
-#: Observations per kept episode: the initial one and one after each action.
-OBSERVATIONS_PER_EPISODE = ACTIONS_PER_EPISODE + 1
 EPISODE_GLOB = "episode_*.npz"
 EPISODE_RE = re.compile(r"^episode_(\d{6,})\.npz$")
-#: Fixed zip timestamp: the same attempt gives the same file, byte for byte.
-ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
-#: zlib level for episode files: 1 is several times faster than 6 and barely larger for renders.
-ZIP_COMPRESS_LEVEL = 1
-
-#: Arrays of one episode file: name -> (dtype, shape; "H", "W" from the image size).
-EPISODE_ARRAYS: dict[str, tuple[str, tuple[Any, ...]]] = {
-    "rgb_top": ("uint8", (OBSERVATIONS_PER_EPISODE, "H", "W", 3)),
-    "rgb_front": ("uint8", (OBSERVATIONS_PER_EPISODE, "H", "W", 3)),
-    "seg_top": ("uint8", (OBSERVATIONS_PER_EPISODE, "H", "W")),
-    "seg_front": ("uint8", (OBSERVATIONS_PER_EPISODE, "H", "W")),
-    "ee_state": ("float32", (OBSERVATIONS_PER_EPISODE, 2)),
-    "action_pos": ("float32", (ACTIONS_PER_EPISODE, 3)),
-    "action_rot": ("float32", (ACTIONS_PER_EPISODE, 4)),
-    "action_release": ("uint8", (ACTIONS_PER_EPISODE,)),
-    "pos_error_m": ("float32", (ACTIONS_PER_EPISODE,)),
-    "physics_steps": ("int32", (ACTIONS_PER_EPISODE,)),
-    "instruction": ("str", ()),
-    "attempt": ("int64", ()),
-    "seed": ("int64", ()),
-}
-OBS_KEYS = ("rgb_top", "rgb_front", "seg_top", "seg_front", "ee_state")
-ACTION_KEYS = ("action_pos", "action_rot", "action_release")
-
-
-class DemoFormatError(ValueError):
-    """An episode file or ``meta.json`` that cannot be read as labkit demonstrations."""
 
 
 def episode_seed(seed: int, attempt: int) -> int:
@@ -78,33 +48,6 @@ def episode_seed(seed: int, attempt: int) -> int:
 def episode_path(folder: Path, attempt: int) -> Path:
     """Where the episode of attempt ``attempt`` is stored (named by attempt, never renumbered)."""
     return Path(folder) / f"episode_{attempt:06d}.npz"
-
-
-def write_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    """An ``.npz`` that ``numpy.load`` reads, with fixed timestamps, written atomically."""
-    with atomic_write(path) as raw, zipfile.ZipFile(raw, "w", allowZip64=True) as archive:
-        for key in sorted(arrays):
-            buffer = io.BytesIO()
-            np.lib.format.write_array(buffer, np.asarray(arrays[key], order="C"), allow_pickle=False)
-            info = zipfile.ZipInfo(f"{key}.npy", date_time=ZIP_EPOCH)
-            info.external_attr = 0o644 << 16
-            archive.writestr(info, buffer.getvalue(), compress_type=zipfile.ZIP_DEFLATED,
-                             compresslevel=ZIP_COMPRESS_LEVEL)
-
-
-def episode_arrays(observations: list[dict], actions: list[dict], infos: list[dict],
-                    attempt: int, seed: int) -> dict[str, np.ndarray]:
-    """The arrays of one episode file (:data:`EPISODE_ARRAYS`) from a :func:`run_episode` result."""
-    arrays = {key: np.stack([obs[key] for obs in observations]) for key in OBS_KEYS}
-    arrays["action_pos"] = np.stack([np.asarray(a["pos"], np.float32) for a in actions])
-    arrays["action_rot"] = np.stack([np.asarray(a["rot"], np.float32) for a in actions])
-    arrays["action_release"] = np.array([int(a["release"]) for a in actions], np.uint8)
-    arrays["pos_error_m"] = np.array([i["pos_error_m"] for i in infos[1:]], np.float32)
-    arrays["physics_steps"] = np.array([i["physics_steps"] for i in infos[1:]], np.int32)
-    arrays["instruction"] = np.array(infos[0]["instruction"])
-    arrays["attempt"] = np.array(attempt, np.int64)
-    arrays["seed"] = np.array(seed, np.int64)
-    return arrays
 
 
 def failure_reason(actions: list[dict], infos: list[dict]) -> str | None:
@@ -132,10 +75,57 @@ def init_worker(env_kwargs: dict[str, Any], folder: str, seed: int) -> None:
 def init_pool_worker(env_kwargs: dict[str, Any], folder: str, seed: int) -> None:
     """:func:`init_worker` in a worker process: Ctrl-C is left to the parent, which stops the workers.
 
-    (Otherwise each worker prints its own KeyboardInterrupt traceback.)
+    (Otherwise each worker prints its own KeyboardInterrupt traceback.) The worker also ends
+    itself when the parent is gone (:func:`exit_with_parent`).
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    exit_with_parent()
     init_worker(env_kwargs, folder, seed)
+
+
+#: Exit status of a worker that ended itself because its parent was gone.
+PARENT_GONE_EXIT_STATUS = 3
+#: Seconds between looks at the parent's process id, where there is no sentinel to wait on.
+PARENT_POLL_S = 0.5
+#: Held while a worker writes an episode file: a worker whose parent is gone first lets it finish,
+#: so that it leaves a whole file or none, never a temporary one.
+_WRITING = threading.Lock()
+
+
+def exit_with_parent() -> None:
+    """End this process (``os._exit``) as soon as its parent is gone, however the parent ended.
+
+    A parent killed with SIGKILL (or TerminateProcess) cannot stop its workers; they would keep
+    rolling out and writing episodes. A daemon thread waits on the parent's sentinel
+    (``multiprocessing.parent_process()``: a pipe on POSIX, a process handle on Windows, closed or
+    signalled when the parent ends), or where there is none polls the parent's pid. Once the
+    workers are gone, multiprocessing's resource tracker sees its last client go and exits too.
+    """
+    parent = multiprocessing.parent_process()
+    try:
+        sentinel = parent.sentinel if parent is not None else None
+    except ValueError:  # (a parent process object without one)
+        sentinel = None
+    threading.Thread(target=_exit_when_parent_gone, args=(sentinel, os.getppid()), name="labkit-exit-with-parent",
+                     daemon=True).start()
+
+
+def _exit_when_parent_gone(sentinel: Any, parent_pid: int) -> None:
+    _wait_for_parent(sentinel, parent_pid)
+    with _WRITING:  # a write in progress finishes (a fraction of a second); none starts after it
+        os._exit(PARENT_GONE_EXIT_STATUS)
+
+
+def _wait_for_parent(sentinel: Any, parent_pid: int) -> None:
+    """Return once the parent is gone: its sentinel is ready or, without one, this process has another parent."""
+    if sentinel is not None:
+        try:
+            multiprocessing.connection.wait([sentinel])
+            return
+        except OSError:  # a sentinel that cannot be waited on: look at the parent's pid instead
+            pass
+    while os.getppid() == parent_pid:
+        time.sleep(PARENT_POLL_S)
 
 
 #: Serialises the moments a :class:`WorkerProcess` hides ``__main__`` (one start at a time).
@@ -194,7 +184,8 @@ def run_attempt(attempt: int) -> tuple[int, str | None, int, float]:
     observations, actions, infos = run_episode(env, seed=s)
     reason = failure_reason(actions, infos)
     if reason is None:
-        write_npz_atomic(episode_path(folder, attempt), episode_arrays(observations, actions, infos, attempt, s))
+        with _WRITING:
+            write_npz_atomic(episode_path(folder, attempt), episode_arrays(observations, actions, infos, attempt, s))
     return attempt, reason, os.getpid(), peak_rss_mib()
 
 
@@ -245,26 +236,3 @@ def _windows_peak_working_set() -> int:
     if not psapi.GetProcessMemoryInfo(kernel32.GetCurrentProcess(), ctypes.byref(counters), counters.cb):
         raise OSError("GetProcessMemoryInfo failed")
     return int(counters.PeakWorkingSetSize)
-
-
-def load_episode(path: Path, height: int, width: int) -> dict[str, np.ndarray]:
-    """One episode file, checked against :data:`EPISODE_ARRAYS`; errors name the file."""
-    advice = "delete it and run collect_demos on the folder again to re-collect that attempt"
-    try:
-        with np.load(path, allow_pickle=False) as archive:
-            arrays = {name.removesuffix(".npy"): archive[name] for name in archive.files}
-    except Exception as error:  # BadZipFile, bad CRC, EOFError, not-a-zip ValueError, …
-        raise DemoFormatError(f"{path}: corrupt or truncated episode file ({type(error).__name__}: {error}); "
-                              f"{advice}") from None
-    missing = set(EPISODE_ARRAYS) - set(arrays)
-    if missing:
-        raise DemoFormatError(f"{path}: episode file lacks array(s) {sorted(missing)}; {advice}")
-    sizes = {"H": height, "W": width}
-    for name, (dtype, shape) in EPISODE_ARRAYS.items():
-        want = tuple(sizes.get(d, d) for d in shape)
-        got = arrays[name]
-        ok_dtype = got.dtype.kind == "U" if dtype == "str" else got.dtype == np.dtype(dtype)
-        if not ok_dtype or got.shape != want:
-            raise DemoFormatError(f"{path}: array {name!r} is {got.dtype}{list(got.shape)}, expected "
-                                  f"{dtype}{list(want)} (image size {height}x{width} from meta.json); {advice}")
-    return arrays

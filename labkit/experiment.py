@@ -6,7 +6,8 @@ three Table 2 configurations with one recipe, validates each every k epochs on 4
 seeds, never used for training or selection) and writes ``data/results/table2.json``. Every
 stage resumes: the demonstrations (collection is deterministic), the training runs (``last.pt``)
 and the rows already in the results file, so an interrupted experiment loses at most an epoch.
-The file is written by the run only; notebook 07 and the README read it.
+The file is written by the run only; notebook 07 and the README read it. What notebook 07 asks
+of the failures a row kept is :mod:`labkit.failures`; its statistics are :mod:`labkit.stats`.
 """
 
 from __future__ import annotations
@@ -18,12 +19,18 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
-from labkit.atomic import write_text
+from labkit.atomic import UnreadableFileError, read_json, write_text
+from labkit.checkpoints import load_policy, save_policy
+from labkit.dataset import DemoDataset, collect_demos
 from labkit.devices import resolve_device
+from labkit.env import DEFAULT_IMAGE_SIZE_PX
 from labkit.evaluation import VALIDATION_SEED, evaluate
+from labkit.failures import keep_failures
+from labkit.policy import CONFIGS, PAPER_CONFIGS, config_from_dict
+from labkit.stats import success_interval
+from labkit.training import DEFAULT_RECIPE, get_recipe, train, trained_config
 
 #: The rows of Table 2: the paper's network and its two ablations, then labkit's keypoint rows.
 TABLE2_ROWS = ("paper", "no_embedding", "paper_no_stacking", "ours", "no_stacking")
@@ -35,8 +42,6 @@ PAPER_TABLE2 = {"paper": 0.85, "no_embedding": 0.03, "paper_no_stacking": 0.825}
 #: The paper's note on `ours`: about 70 % on average after epoch 200.
 PAPER_OURS_AVERAGE = 0.70
 PAPER_HARDWARE = "NVIDIA RTX 2080 Ti, 450 epochs per row (about 8 hours)"
-#: Failed test rollouts kept per row for Figure 4-style pictures.
-FAILURES_KEPT = 3
 RESULTS_FORMAT = 1
 #: Held-out episodes notebook 07 rolls out live, and its homework's sweep (about 10 s at 64x128).
 NOTEBOOK_LIVE_EPISODES = 3
@@ -63,25 +68,23 @@ def device_name(device: torch.device) -> str:
 
 def results_path(results: str | Path, recipe: str) -> Path:
     """``table2.json`` for the default recipe, ``table2_<recipe>.json`` for another (e.g. the GPU paper run)."""
-    from labkit.training import DEFAULT_RECIPE
-
     return Path(results) / ("table2.json" if recipe == DEFAULT_RECIPE else f"table2_{recipe}.json")
 
 
 def demos_path(data: str | Path, observation_size: tuple[int, int]) -> Path:
     """Where the experiment keeps its 1000 demonstrations: ``data/demos`` at 128x256, else ``data/demos_HxW``."""
     h, w = observation_size
-    return Path(data) / ("demos" if (h, w) == (128, 256) else f"demos_{h}x{w}")
+    return Path(data) / ("demos" if (h, w) == DEFAULT_IMAGE_SIZE_PX else f"demos_{h}x{w}")
 
 
 def load_table(path: str | Path) -> dict[str, Any]:
     """A results file written by :func:`run_table2`; a clear error when it is missing or foreign."""
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"no results at {path}: run `python -m labkit experiment table2` to make them")
-    table = json.loads(path.read_text(encoding="utf-8"))
-    if table.get("format") != RESULTS_FORMAT or "rows" not in table:
-        raise ValueError(f"{path} is not a labkit Table 2 results file (format {RESULTS_FORMAT})")
+    fix = "run `python -m labkit experiment table2` to make them"
+    table = read_json(path, "Table 2 results file", fix)
+    if (not isinstance(table, dict) or table.get("format") != RESULTS_FORMAT or not isinstance(table.get("rows"), dict)
+            or not all(isinstance(row, dict) for row in table["rows"].values())):
+        raise UnreadableFileError(f"{path} is not a labkit Table 2 results file (format {RESULTS_FORMAT}): {fix}")
     return table
 
 
@@ -99,10 +102,6 @@ def run_table2(demos: str | Path | None = None, results: str | Path = "data/resu
     written there in fp16 (labkit 0.4 shipped it; the shipped policy is now the robust one that
     ``experiment generalization`` writes).
     """
-    from labkit.demos import DemoDataset, collect_demos
-    from labkit.policy import CONFIGS
-    from labkit.training import DEFAULT_RECIPE, get_recipe, trained_config
-
     recipe = recipe or DEFAULT_RECIPE
     unknown = [r for r in rows if r not in CONFIGS]
     if unknown:
@@ -130,23 +129,18 @@ def run_table2(demos: str | Path | None = None, results: str | Path = "data/resu
         table["rows"][name] = row
         write_text(out_file, json.dumps(table, indent=1) + "\n")
         if checkpoint is not None and name == "ours" and recipe == DEFAULT_RECIPE:
-            policy.save(checkpoint, half=True, extra={"test": {k: row[k] for k in
-                                                               ("success_final", "test_episodes", "test_seeds")}})
+            save_policy(policy, checkpoint, half=True, extra={"test": {k: row[k] for k in
+                                                                       ("success_final", "test_episodes", "test_seeds")}})
     return table
 
 
 def network_of(name: str) -> str:
     """"paper" for the paper's network (no keypoints), "keypoints" for labkit's rows."""
-    from labkit.policy import PAPER_CONFIGS
-
     return "paper" if name in PAPER_CONFIGS else "keypoints"
 
 
 def _row(name: str, dataset, settings: dict[str, Any], run_dir: Path, results: Path, dev: torch.device):
     """Train, validate and test one configuration; its results row (JSON) and the tested policy."""
-    from labkit.policy import load_policy
-    from labkit.training import train
-
     trained = train(name, dataset, epochs=settings["epochs"], eval_every=settings["eval_every"],
                     eval_episodes=settings["eval_episodes"], seed=settings["seed"], out=run_dir,
                     recipe=settings["recipe"], device=str(dev))
@@ -186,63 +180,14 @@ def _row(name: str, dataset, settings: dict[str, Any], run_dir: Path, results: P
 
 def same_config(stored: dict[str, Any], config) -> bool:
     """Whether a row's stored config (JSON) is ``config``; fields it predates count as their defaults."""
-    from labkit.policy import config_from_dict
-
     try:
         return config_from_dict(stored) == config
     except TypeError:  # a field this labkit does not know, or none at all
         return False
 
 
-def keep_failures(rollouts, folder: Path, name: str, policy=None) -> list[str]:
-    """Save the first few failed test rollouts (for the failure-case pictures); their file names.
-
-    With a keypoint ``policy``, each file gets its :func:`explain_rollout` beside it
-    (``<file>.explain.json``), so the pictures can be drawn without the run's checkpoint. The
-    row's files from an earlier run are removed first, so the folder holds this run's only.
-    """
-    folder.mkdir(parents=True, exist_ok=True)
-    for stale in [*folder.glob(f"{name}_seed*.npz"), *folder.glob(f"{name}_seed*.explain.json")]:
-        stale.unlink()
-    kept = []
-    for r in [r for r in rollouts if not r.success][:FAILURES_KEPT]:
-        path = folder / f"{name}_seed{r.seed}.npz"
-        r.save(path)
-        if policy is not None and policy.keypoints is not None:
-            save_explanation(explain_rollout(policy, r), explanation_path(path))
-        kept.append(path.name)
-    return kept
-
-
-def explanation_path(failure: str | Path) -> Path:
-    """Where the explanation of a kept failure is stored: beside it, ``<name>.explain.json``."""
-    failure = Path(failure)
-    return failure.with_name(failure.stem + ".explain.json")
-
-
-def save_explanation(explanations: list[dict[str, Any]], path: str | Path) -> Path:
-    """:func:`explain_rollout`'s output as JSON (atomic): keypoints and weights per view, per action."""
-    plain = [{"keypoints": {v: np.asarray(k).round(5).tolist() for v, k in e["keypoints"].items()},
-              "weights": {v: np.asarray(w).round(5).tolist() for v, w in e["weights"].items()},
-              "image_size": list(e["image_size"])} for e in explanations]
-    write_text(path, json.dumps(plain) + "\n")
-    return Path(path)
-
-
-def load_explanation(path: str | Path) -> list[dict[str, Any]]:
-    """An explanation written by :func:`save_explanation`, as :func:`labkit.viz.explained_rollout` takes it."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"no explanation at {path}: it is written when the experiment keeps the failure")
-    return [{"keypoints": {v: np.asarray(k) for v, k in e["keypoints"].items()},
-             "weights": {v: np.asarray(w) for v, w in e["weights"].items()},
-             "image_size": tuple(e["image_size"])} for e in json.loads(path.read_text(encoding="utf-8"))]
-
-
-def table_rows(table: dict[str, Any]) -> list[dict[str, Any]]:
+def table2_rows(table: dict[str, Any]) -> list[dict[str, Any]]:
     """Table 2 as printable rows, the paper's network first, each beside the paper's number where it has one."""
-    from labkit.evaluation import success_interval
-
     out = []
     for name in TABLE2_ROWS:
         row = table["rows"].get(name)
@@ -261,7 +206,7 @@ def format_table(table: dict[str, Any]) -> str:
     """Table 2 as Markdown (what the README and notebook 07 show)."""
     lines = ["| configuration | network | paper: best validation | labkit: best validation | labkit: held-out test "
              "(95 % interval) | epochs | compute |", "|---|---|---|---|---|---|---|"]
-    for r in table_rows(table):
+    for r in table2_rows(table):
         paper = "—" if r["paper_best"] is None else f"{r['paper_best']:.1%}"
         low, high = r["interval"]
         lines.append(f"| {r['config']} | {r['network']} | {paper} | {r['success_best']:.1%} | "
@@ -270,131 +215,3 @@ def format_table(table: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def failure_kind(rollout) -> str:
-    """Why a rollout failed, in the paper's Figure 4 terms, read from what the cup held at each step."""
-    from labkit.catalog import parse_instruction
-
-    if rollout.success:
-        return "success"
-    named = " ".join(parse_instruction(rollout.instruction).pick)
-    held = [info.get("holding") for info in rollout.infos if info.get("holding")]
-    if not held:
-        return "never gripped anything (missed the object)"
-    if named not in held:
-        return "gripped the wrong item"
-    if rollout.failure:
-        return f"held the named object, then: {rollout.failure}"
-    return "held the named object but did not leave it in the container"
-
-
-#: A move farther than this from where the oracle would go (on the table, x and y) counts as wrong:
-#: the oracle's own noise is 3 mm, and a grasp 20 mm off still grips 98 % of the time.
-WRONG_MOVE_TOLERANCE_M = 0.02
-
-
-def lookalikes(item: tuple[str, str], items) -> list[tuple[str, str]]:
-    """The items of a scene that share a color or a shape with ``item`` (and are not it)."""
-    from labkit.tasks import looks_like
-
-    return [other for other in items if looks_like(other, item)]
-
-
-def first_wrong_move(rollout, n_distractors: int = 1, **task: Any) -> dict[str, Any] | None:
-    """The first move of a rollout that lands more than WRONG_MOVE_TOLERANCE_M from the oracle's target.
-
-    The rollout is replayed in its scene (same seed, same actions: the simulator is deterministic)
-    and, before each move, the oracle's noiseless waypoint is read. Returns ``None`` if no move
-    was wrong, else the step (0-based), the item the move was for, the error, the scene item nearest
-    to where the tip went, and the look-alikes of the target (same color or shape) with the distance
-    from the move to the midpoint between each and the target, the mark of a choice split between
-    them. ``task``: the env's other task settings the rollout was made with (:mod:`labkit.tasks`:
-    ``distractor_sampler``, ``wording``, ``split``).
-    """
-    from labkit.catalog import parse_instruction
-    from labkit.env import PutInEnv
-    from labkit.oracle import ACTIONS_PER_EPISODE, waypoint
-
-    size = tuple(np.asarray(rollout.observations[0]["rgb_top"]).shape[:2])
-    env = PutInEnv(n_distractors=n_distractors, image_size=size, **task)
-    _, info = env.reset(seed=rollout.seed)
-    named = parse_instruction(rollout.instruction)
-    try:
-        if info["instruction"] != rollout.instruction:
-            raise ValueError(f"seed {rollout.seed} with {n_distractors} distractor(s) {task or ''} is not this rollout's scene "
-                             f"({info['instruction']!r}, not {rollout.instruction!r}); replay needs an episode of "
-                             "labkit.evaluate (seeded scene, sampled instruction)")
-        for t, action in enumerate(rollout.actions):
-            target, _ = waypoint(env, min(t, ACTIONS_PER_EPISODE - 1))
-            went = np.asarray(action["pos"], dtype=float)[:2]
-            error_m = float(np.linalg.norm(went - target[:2]))
-            if error_m > WRONG_MOVE_TOLERANCE_M:
-                aim = named.pick if env.holding is None else named.place
-                centre = {item: env.item_pose(item)[0][:2] for item in env.items}
-                candidates = [item for item in env.items if item != env.holding]  # not what hangs from the cup
-                nearest = min(candidates, key=lambda item: np.linalg.norm(went - centre[item]))
-                split = {" ".join(other): 1000 * float(np.linalg.norm(went - (centre[aim] + centre[other]) / 2))
-                         for other in lookalikes(aim, env.items)}
-                return {"step": t, "for": " ".join(aim), "error_mm": 1000 * error_m, "nearest": " ".join(nearest),
-                        "nearest_mm": 1000 * float(np.linalg.norm(went - centre[nearest])),
-                        "midpoint_mm": split}
-            env.step(action)
-    finally:
-        env.close()
-    return None
-
-
-#: How close to an item's centre a move must land to count as going for that item.
-ITEM_REACH_M = 0.04
-
-
-def wrong_move_cause(move: dict[str, Any] | None) -> str:
-    """What a :func:`first_wrong_move` says went wrong, in a few words (grounding or precision)."""
-    if move is None:
-        return "no wrong move (it went where the oracle would, and the physics failed)"
-    split = min(move["midpoint_mm"].values(), default=float("inf"))
-    if split < move["error_mm"] / 2:
-        return "split between look-alikes (the move landed near their midpoint)"
-    if move["nearest_mm"] > 1000 * ITEM_REACH_M:
-        return "went to no item (lost)"
-    if move["nearest"] != move["for"]:
-        alike = move["nearest"] in move["midpoint_mm"]
-        return "went for a look-alike" if alike else "went for another item"
-    return "imprecise (near the right item, too far to succeed)"
-
-
-def explain_rollout(policy, rollout) -> list[dict[str, Any]]:
-    """:meth:`labkit.Policy.explain` at every action of a rollout, for :func:`labkit.viz.explained_rollout`."""
-    return [policy.explain(rollout.observations[:t + 1], rollout.instruction) for t in range(len(rollout.actions))]
-
-
-def load_failures(table: dict[str, Any], results: str | Path, row: str) -> list:
-    """The failed test rollouts a row kept (files under ``results/failures``)."""
-    from labkit.evaluation import Rollout
-
-    return [Rollout.load(Path(results) / "failures" / name) for name in table["rows"][row]["failures"]]
-
-
-def load_explanations(table: dict[str, Any], results: str | Path, row: str) -> list[list[dict[str, Any]]]:
-    """The stored explanations of a row's kept failures, in :func:`load_failures` order (keypoint rows only)."""
-    return [load_explanation(explanation_path(Path(results) / "failures" / name)) for name in table["rows"][row]["failures"]]
-
-
-def expected_best(p: float, evaluations: int, episodes: int, trials: int = 20_000, seed: int = 0) -> float:
-    """The mean of the best of ``evaluations`` success rates, each measured on ``episodes`` episodes,
-    of a policy whose true success rate is ``p`` and never changes (simulated, ``trials`` times).
-
-    What reporting the best validation figure adds to a policy that does not improve at all.
-    """
-    if not 0.0 <= p <= 1.0 or evaluations < 1 or episodes < 1:
-        raise ValueError(f"need 0 <= p <= 1 and at least one evaluation and episode, got p={p}, "
-                         f"evaluations={evaluations}, episodes={episodes}")
-    rates = np.random.default_rng(seed).binomial(episodes, p, size=(trials, evaluations)) / episodes
-    return float(rates.max(axis=1).mean())
-
-
-def average_success(history: list[dict[str, Any]], from_epoch: int) -> float:
-    """Mean validation success of the evaluations at epochs >= ``from_epoch`` (the paper's "average after 200")."""
-    rates = [h["success_rate"] for h in history if "success_rate" in h and h["epoch"] >= from_epoch]
-    if not rates:
-        raise ValueError(f"no evaluation at or after epoch {from_epoch}")
-    return sum(rates) / len(rates)

@@ -15,6 +15,7 @@ Like Table 2 it resumes: the demonstrations, the runs and the rows already in th
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import time
 from dataclasses import dataclass
@@ -23,11 +24,17 @@ from typing import Any
 
 import torch
 
-from labkit.atomic import write_text
+from labkit.atomic import UnreadableFileError, read_json, write_text
+from labkit.checkpoints import load_policy, save_policy
+from labkit.dataset import DemoDataset
+from labkit.demos import collect
 from labkit.devices import resolve_device
-from labkit.evaluation import evaluate, success_interval
-# a row's kept failures are stored and read as Table 2's are (notebook 08 calls them from here)
-from labkit.experiment import TEST_SEED, keep_failures, load_explanations, load_failures  # noqa: F401
+from labkit.evaluation import evaluate
+from labkit.experiment import TEST_SEED
+from labkit.failures import keep_failures  # a row's kept failures are stored and read as Table 2's are
+from labkit.stats import success_interval
+from labkit.tasks import TASK_DEFAULTS, Task
+from labkit.training import DEFAULT_RECIPE, get_recipe, train
 
 #: Base seed of the rows' held-out test episodes (validation uses VALIDATION_SEED, Table 2 2,000,000+).
 GENERALIZATION_SEED = 3_000_000
@@ -56,17 +63,21 @@ class Row:
     label: str
     training: str
     n_distractors: int
-    distractor_sampler: str = "random"
-    wording: str = "template"
-    split: str = "all"
+    distractor_sampler: str = TASK_DEFAULTS["distractor_sampler"]
+    wording: str = TASK_DEFAULTS["wording"]
+    split: str = TASK_DEFAULTS["split"]
     seed: int = GENERALIZATION_SEED
     target: float | None = None  # the success the robustness issue asks for
 
+    @functools.cached_property
+    def test_task(self) -> Task:
+        """The test episodes' :class:`labkit.tasks.Task` (made, and checked, once)."""
+        return Task(self.n_distractors, self.distractor_sampler, self.wording, self.split)
+
     @property
     def task(self) -> dict[str, Any]:
-        """The test episodes' settings, as :func:`labkit.evaluate` takes them."""
-        return {"n_distractors": self.n_distractors, "distractor_sampler": self.distractor_sampler,
-                "wording": self.wording, "split": self.split}
+        """The test episodes' settings as JSON: keyword arguments of :func:`labkit.evaluate` (notebook 08's ``**``)."""
+        return self.test_task.to_json()
 
 
 ROWS: tuple[Row, ...] = (
@@ -80,6 +91,11 @@ ROWS: tuple[Row, ...] = (
     Row("table2_episodes", "Table 2's 100 test episodes", "robust", 1, seed=TEST_SEED, target=0.96),
 )
 ROW_NAMES = tuple(row.name for row in ROWS)
+
+
+def training_task(training: str) -> Task:
+    """What the demonstrations of a training run of :data:`TRAININGS` ask: :data:`TRAINING_TASK` on its split."""
+    return Task(**TRAINING_TASK, split=TRAININGS[training]["split"])
 
 
 def get_row(name: str) -> Row:
@@ -99,11 +115,11 @@ def demos_folder(data: str | Path, training: str, observation_size: tuple[int, i
 def load_results(path: str | Path) -> dict[str, Any]:
     """A file written by :func:`run_generalization`; a clear error when it is missing or foreign."""
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"no results at {path}: run `python -m labkit experiment generalization`")
-    table = json.loads(path.read_text(encoding="utf-8"))
-    if table.get("format") != RESULTS_FORMAT or table.get("kind") != "generalization":
-        raise ValueError(f"{path} is not a labkit generalization results file (format {RESULTS_FORMAT})")
+    fix = "run `python -m labkit experiment generalization` to make them"
+    table = read_json(path, "generalization results file", fix)
+    if (not isinstance(table, dict) or table.get("format") != RESULTS_FORMAT or table.get("kind") != "generalization"
+            or not isinstance(table.get("rows"), dict) or not all(isinstance(r, dict) for r in table["rows"].values())):
+        raise UnreadableFileError(f"{path} is not a labkit generalization results file (format {RESULTS_FORMAT}): {fix}")
     return table
 
 
@@ -122,8 +138,6 @@ def run_generalization(data: str | Path = "data", results: str | Path = "data/re
     baseline saw every pair and item). ``checkpoint``: where the tested ``robust`` policy is also
     written in fp16 (the shipped one).
     """
-    from labkit.training import DEFAULT_RECIPE, get_recipe
-
     chosen = [get_row(name) for name in rows]
     recipe = get_recipe(DEFAULT_RECIPE)
     out_file = Path(results) / "generalization.json"
@@ -145,8 +159,6 @@ def run_generalization(data: str | Path = "data", results: str | Path = "data/re
             table["rows"][row.name] = _test_row(policy, row, test_episodes, demo_seeds, Path(results), f"gen_{row.name}")
             if baseline is not None and training == "robust":
                 if baseline_policy is None:  # loaded once, for every row it is tested on
-                    from labkit.policy import load_policy
-
                     baseline_policy = load_policy(baseline)
                 table["baseline"]["checkpoint"] = Path(baseline).name
                 table["baseline"][row.name] = _test_row(baseline_policy, row, test_episodes, demo_seeds,
@@ -156,21 +168,17 @@ def run_generalization(data: str | Path = "data", results: str | Path = "data/re
         if checkpoint is not None and training == "robust":
             tested = {name: {k: table["rows"][name][k] for k in ("successes", "episodes", "seeds")}
                       for name in table["rows"] if get_row(name).training == "robust"}
-            policy.save(checkpoint, half=True, extra={"generalization": tested})
+            save_policy(policy, checkpoint, half=True, extra={"generalization": tested})
     return table
 
 
 def _train_run(training: str, data: str | Path, run_dir: Path, n_demos: int, workers: int,
                observation_size: tuple[int, int], dev: torch.device, schedule: dict[str, Any]):
     """Collect (or reuse) one run's demonstrations and train ``ours`` on them (or reuse the run)."""
-    from labkit.demos import DemoDataset, collect
-    from labkit.policy import load_policy
-    from labkit.training import train
-
     spec = TRAININGS[training]
     folder = demos_folder(data, training, observation_size)
-    collect(folder, n_demos, seed=spec["demo_seed"], workers=workers, image_size=observation_size,
-            split=spec["split"], **TRAINING_TASK)
+    task = training_task(training)
+    collect(folder, n_demos, seed=spec["demo_seed"], workers=workers, image_size=observation_size, task=task)
     dataset = DemoDataset(folder)
     trained = train("ours", dataset, out=run_dir, device=str(dev), **schedule)
     selected = run_dir / "best.pt"
@@ -179,7 +187,7 @@ def _train_run(training: str, data: str | Path, run_dir: Path, n_demos: int, wor
                   if "success_rate" in h]
     record = {
         "demos": str(folder.name), "n_demos": n_demos, "demo_seed": spec["demo_seed"], "split": spec["split"],
-        "task": {k: list(v) if isinstance(v, tuple) else v for k, v in TRAINING_TASK.items()},
+        "task": {key: value for key, value in task.to_json().items() if key in TRAINING_TASK},  # the split beside it
         "epochs": trained.history[-1]["epoch"] if trained.history else 0,
         "selected_epoch": max(validation, key=lambda v: (v["success_rate"], v["epoch"]))["epoch"] if validation else None,
         "success_history": validation,
@@ -192,7 +200,7 @@ def _train_run(training: str, data: str | Path, run_dir: Path, n_demos: int, wor
 def _test_row(policy, row: Row, episodes: int, exclude: set[int], results: Path, keep_as: str | None) -> dict[str, Any]:
     """One row: the policy on ``episodes`` held-out episodes of the row's task; its failures kept."""
     started = time.perf_counter()
-    test = evaluate(policy, episodes=episodes, seed=row.seed, exclude_seeds=exclude, **row.task)
+    test = evaluate(policy, episodes=episodes, seed=row.seed, task=row.test_task, exclude_seeds=exclude)
     out = {"label": row.label, "training": row.training, "task": {k: v for k, v in test.items() if k in row.task},
            "successes": test["successes"], "episodes": test["episodes"], "seeds": [test["seeds"][0], test["seeds"][-1]],
            "interval": list(success_interval(test["successes"], test["episodes"])), "target": row.target,
@@ -202,7 +210,7 @@ def _test_row(policy, row: Row, episodes: int, exclude: set[int], results: Path,
     return out
 
 
-def table_rows(table: dict[str, Any]) -> list[dict[str, Any]]:
+def generalization_rows(table: dict[str, Any]) -> list[dict[str, Any]]:
     """The table's rows in :data:`ROWS` order, with the baseline's result beside each where it has one."""
     out = []
     for row in ROWS:
@@ -227,7 +235,7 @@ def format_results(table: dict[str, Any]) -> str:
     base = table.get("baseline", {}).get("checkpoint")
     lines = [f"| test episodes | trained on | labkit `ours`, robust (95 % interval) | "
              f"{'before: ' + base if base else 'baseline'} | asked for |", "|---|---|---|---|---|"]
-    for r in table_rows(table):
+    for r in generalization_rows(table):
         split = TRAININGS[r["training"]]["split"]
         trained = "every pair" if split == "all" else f"`{split}`"
         target = "—" if r["target"] is None else f"≥ {r['target']:.0%}" + (" ✓" if r["met"] else " ✗")

@@ -22,6 +22,8 @@ import gymnasium as gym
 import numpy as np
 
 from labkit.env import PutInEnv
+from labkit.rollouts import ACTIONS_PER_EPISODE, rollout  # notebooks 02, 03, 05 read oracle.ACTIONS_PER_EPISODE
+from labkit.tasks import Task
 
 #: Height above the grasp and drop points of the approach waypoints.
 APPROACH_HEIGHT_M = 0.1
@@ -36,7 +38,6 @@ XY_NOISE_M = 0.003
 Z_NOISE_M = 0.003
 #: Standard deviation of the yaw noise on the (otherwise straight down) tip orientation.
 YAW_NOISE_RAD = 0.05
-ACTIONS_PER_EPISODE = 4
 #: What each of the four actions does, for captions and printouts.
 STEP_NAMES = ("above the object", "down onto it", "above the container", "into it, release")
 #: Success the oracle must reach (SPEC, issue 3), by number of distractors.
@@ -123,17 +124,20 @@ def run_episode(env: gym.Env, seed: int, oracle: Oracle | None = None, options: 
     from ``seed``, so an episode is a function of its seed alone.
     ``observations`` has one more entry than ``actions``: the terminal one.
     """
-    from labkit.evaluation import rollout
-
     oracle = oracle or Oracle(env, seed=seed)
     episode = rollout(env, lambda history, instruction: oracle.act(history[-1]), seed, options,
                       max_actions=ACTIONS_PER_EPISODE)
     return episode.observations, episode.actions, episode.infos
 
 
-def success_rate(n_episodes: int, n_distractors: int = 1, seed: int = 0, **env_kwargs) -> float:
-    """Fraction of seeded oracle episodes that ``f_eval`` (the env's success test) accepts."""
-    env = PutInEnv(n_distractors=n_distractors, **env_kwargs)
+def success_rate(n_episodes: int, n_distractors: int | tuple[int, int] | None = None, seed: int = 0, *,
+                 task: Task | None = None, **env_kwargs) -> float:
+    """Fraction of seeded oracle episodes that ``f_eval`` (the env's success test) accepts.
+
+    The episodes ask what ``task`` says, or a task of ``n_distractors`` (and ``distractor_sampler``,
+    ``wording``, ``split`` among ``env_kwargs``), as :class:`PutInEnv` takes them; default: its task.
+    """
+    env = PutInEnv(n_distractors=n_distractors, task=task, **env_kwargs)
     wins = 0
     for k in range(n_episodes):
         *_, infos = run_episode(env, seed=seed + k)

@@ -14,6 +14,8 @@ from typing import TypeVar
 import numpy as np
 import torch
 
+from labkit.argcheck import positive_int
+
 T = TypeVar("T")
 
 #: Frames stacked by the seed's best configuration.
@@ -22,8 +24,7 @@ DEFAULT_FRAMES = 4
 
 def frame_indices(t: int, n: int) -> list[int]:
     """Indices of the n frames stacked at step t: t-n+1 … t, clipped at 0 (the first frame repeats)."""
-    if n < 1:
-        raise ValueError(f"n (frames to stack) must be at least 1, got {n}")
+    positive_int(n, "n (frames to stack)")
     if t < 0:
         raise ValueError(f"t must be a step of the episode (>= 0), got {t}")
     return [max(0, t - n + 1 + k) for k in range(n)]

@@ -16,16 +16,26 @@ with one random distractor (notebook 08, :mod:`labkit.generalization`):
 
 With the defaults (``"random"``, ``"template"``, ``"all"``) the draws are exactly labkit 0.4's,
 so every seed keeps its scene.
+
+The four settings travel together as one :class:`Task`: validated once when it is made, written
+to JSON and read back (every form labkit ever stored a task in), parsed from the command line.
 """
 
 from __future__ import annotations
 
+import argparse
+import functools
+import string
+from collections.abc import Mapping
+from dataclasses import dataclass
 from itertools import product
+from typing import Any
 
 import numpy as np
 
+from labkit.argcheck import is_int, shown
 from labkit import catalog
-from labkit.catalog import Instruction, Item
+from labkit.catalog import Instruction, InstructionError, Item
 
 # --------------------------------------------------------------------------- wordings
 
@@ -175,39 +185,285 @@ def choose_wording(wording: str, rng: np.random.Generator) -> str:
     return choices[0] if len(choices) == 1 else choices[rng.integers(len(choices))]
 
 
-def check_wording(wording: object) -> None:
-    """A wording set's name, or one wording of your own: a sentence with ``{pick}`` and ``{place}`` the parser reads."""
-    if wording in WORDINGS:
-        return
-    valid = (f"wording must be one of {', '.join(WORDINGS)}, or a sentence with {{pick}} and {{place}} that "
-             f"labkit.parse_instruction reads, e.g. 'move the {{pick}} to the {{place}}'; got {wording!r}")
-    if not isinstance(wording, str) or "{pick}" not in wording or "{place}" not in wording:
-        raise ValueError(valid)
-    try:
-        catalog.parse_instruction(say(Instruction(OBJECTS[0], CONTAINERS[0]), wording))
-    except (KeyError, IndexError, ValueError) as error:  # other braces, or a sentence the parser refuses
-        raise ValueError(f"{valid} ({error})") from None
+# --------------------------------------------------------------------------- checks
 
 
-def check_task_settings(n_distractors: object, distractor_sampler: object, wording: object, split: object,
-                        most: int) -> int | tuple[int, int]:
-    """Validate the env's task settings; returns ``n_distractors`` as an int or a (low, high) tuple."""
-    count = n_distractors
-    if isinstance(count, (list, tuple)) and len(count) == 2 and all(
-            isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in count) and count[0] <= count[1]:
-        count = (int(count[0]), int(count[1]))
-        values = count
-    elif isinstance(count, (int, np.integer)) and not isinstance(count, bool):
-        count = int(count)
-        values = (count, count)
+class TaskError(ValueError):
+    """Task settings no episode can be drawn with; the message says what is valid."""
+
+
+#: Distractors per scene unless asked otherwise: the paper's one random distractor.
+DEFAULT_DISTRACTORS = 1
+#: Most distractors a scene holds beside the object and the container (the env proves its table fits them).
+MAX_DISTRACTORS = 4
+#: Longest wording of one's own, in characters: one sentence (the library's are under 60).
+MAX_WORDING_CHARS = 200
+#: A task's settings, in order: the fields of :class:`Task` and the keys of its JSON.
+TASK_KEYS = ("n_distractors", "distractor_sampler", "wording", "split")
+#: The format fields a wording has, each exactly once and written as it is.
+WORDING_FIELDS = ("pick", "place")
+#: Distinct (wording, split) pairs whose every sentence has been checked, remembered (a few ms each).
+CHECKED_WORDINGS_KEPT = 256
+
+
+
+
+
+def _check_count(value: object, most: int) -> int | tuple[int, int]:
+    """A count as an int, or an inclusive range as an (int, int) tuple; both within 0..``most``."""
+    if is_int(value):
+        count: int | tuple[int, int] = int(value)
+        low = high = int(value)
+    elif isinstance(value, (list, tuple)) and len(value) == 2 and all(is_int(v) for v in value):
+        count = low, high = int(value[0]), int(value[1])
     else:
-        values = None
-    if values is None or not 0 <= values[0] <= values[1] <= most:
-        raise ValueError(f"n_distractors must be an integer from 0 to {most}, or a range (low, high) within it "
-                         f"(more do not fit on the table beside the object and container), got {n_distractors!r}")
-    for name, value, valid in (("distractor_sampler", distractor_sampler, DISTRACTOR_SAMPLERS),
-                               ("split", split, tuple(SPLITS))):
-        if value not in valid:
-            raise ValueError(f"{name} must be one of {', '.join(valid)}; got {value!r}")
-    check_wording(wording)
+        low, high = -1, -1
+    if not 0 <= low <= high <= most:
+        raise TaskError(f"n_distractors must be an integer from 0 to {most}, or a range (low, high) within it "
+                        f"(more do not fit on the table beside the object and container), got {shown(value)}")
     return count
+
+
+@functools.cache
+def most_distractors(split: str) -> int:
+    """How many distractors every scene of ``split`` has items for: its fewest spare items (the table allows fewer)."""
+    _check_name("split", split, tuple(SPLITS))
+
+    def spare(pick: Item, place: Item) -> int:
+        return sum(1 for i in catalog.ITEMS if i not in (pick, place)
+                   and not (split in ITEM_FREE_SPLITS and held_out_item(i)))
+    return min(spare(pick, place) for pick, place in SPLITS[split])
+
+
+def _wording_problem(wording: str) -> str | None:
+    """What keeps ``wording`` from being a sentence with ``{pick}`` and ``{place}``, as they are, once each."""
+    if not wording.strip():
+        return "it is empty"
+    if len(wording) > MAX_WORDING_CHARS:
+        return f"it has {len(wording)} characters; a wording is one sentence of at most {MAX_WORDING_CHARS}"
+    unprinted = [c for c in wording if not c.isprintable()]
+    if unprinted:
+        return (f"it holds {unprinted[0]!r}; a wording is one line of printed characters (no line break, tab, "
+                f"or other control or spacing character but the plain space)")
+    try:
+        parts = list(string.Formatter().parse(wording))
+    except ValueError as error:  # a lone brace
+        return f"its braces do not pair up ({error})"
+    fields = []
+    for literal, field, spec, conversion in parts:
+        if "{" in literal or "}" in literal:
+            return "it has literal braces ('{{' or '}}'); the only braces are those of {pick} and {place}"
+        if field is None:
+            continue
+        if field not in WORDING_FIELDS:
+            return (f"{{{field}}} is no field; the fields are {{pick}} and {{place}}, by name, with no position, "
+                    f"index or attribute")
+        if conversion is not None or spec:
+            return f"write {{{field}}} as it is, with no conversion ('!r') or format spec (':...')"
+        fields.append(field)
+    for field in WORDING_FIELDS:
+        if fields.count(field) != 1:
+            return f"it has {{{field}}} {fields.count(field)} times; a wording names each item exactly once"
+    if "".join(literal + ("" if field is None else f"{{{field}}}") for literal, field, _, _ in parts) != wording:
+        return "write {pick} and {place} as they are (no empty format spec, e.g. '{pick:}')"
+    return None
+
+
+def _valid_wordings(wording: object) -> str:
+    return (f"wording must be one of {', '.join(WORDINGS)}, or a sentence with {{pick}} and {{place}} that "
+            f"labkit.parse_instruction reads, e.g. 'move the {{pick}} to the {{place}}'; got {shown(wording)}")
+
+
+@functools.lru_cache(maxsize=CHECKED_WORDINGS_KEPT)
+def _check_sentences(wording: str, split: str) -> None:
+    """Say ``wording`` with every pair ``split`` can ask for; each must parse back to that pair."""
+    for pick, place in SPLITS[split]:
+        instruction = Instruction(pick, place)
+        sentence = say(instruction, wording)
+        try:
+            parsed = catalog.parse_instruction(sentence)
+        except InstructionError as error:
+            raise TaskError(f"{_valid_wordings(wording)} ({error})") from None
+        if parsed != instruction:
+            raise TaskError(f"{_valid_wordings(wording)} ({sentence!r} reads as {parsed.text!r}, "
+                            f"not {instruction.text!r})")
+
+
+def check_wording(wording: object, split: str = "all") -> None:
+    """A wording set's name, or one wording of your own that says every pair of ``split`` so the parser reads it.
+
+    One's own is a line with ``{pick}`` and ``{place}`` once each, as they are (no index, attribute,
+    conversion or format spec, no other braces), and each of its sentences must parse back to its pair.
+    """
+    if isinstance(wording, str) and wording in WORDINGS:
+        return
+    if not isinstance(wording, str):
+        raise TaskError(f"{_valid_wordings(wording)} (of type {type(wording).__name__}, not str)")
+    problem = _wording_problem(wording)
+    if problem is not None:
+        raise TaskError(f"{_valid_wordings(wording)}: {problem}")
+    _check_sentences(str(wording), _check_name("split", split, tuple(SPLITS)))
+
+
+def _check_name(name: str, value: object, valid: tuple[str, ...]) -> str:
+    if not isinstance(value, str) or value not in valid:
+        raise TaskError(f"{name} must be one of {', '.join(valid)}; got {shown(value)}")
+    return str(value)
+
+
+# --------------------------------------------------------------------------- the task
+
+
+@dataclass(frozen=True)
+class Task:
+    """What every episode of an env asks: its distractors, their sampler, the wording and the split.
+
+    ``n_distractors`` is a count or an inclusive ``(low, high)`` range drawn per episode. Validated when
+    made (:class:`TaskError` says what is valid); numpy ints become ints and lists tuples, so equal
+    settings make equal tasks. ``dataclasses.replace(task, ...)`` makes a changed one, validated too.
+    """
+
+    n_distractors: int | tuple[int, int] = DEFAULT_DISTRACTORS
+    distractor_sampler: str = TASK_DEFAULTS["distractor_sampler"]
+    wording: str = TASK_DEFAULTS["wording"]
+    split: str = TASK_DEFAULTS["split"]
+
+    def __post_init__(self) -> None:
+        set_ = functools.partial(object.__setattr__, self)
+        set_("n_distractors", _check_count(self.n_distractors, MAX_DISTRACTORS))
+        set_("distractor_sampler", _check_name("distractor_sampler", self.distractor_sampler, DISTRACTOR_SAMPLERS))
+        set_("split", _check_name("split", self.split, tuple(SPLITS)))
+        most = most_distractors(self.split)
+        if self.distractor_range[1] > most:
+            raise TaskError(f"n_distractors: split {self.split!r} has items for at most {most} distractors in some "
+                            f"scenes, got {self.n_distractors!r}")
+        check_wording(self.wording, self.split)
+        set_("wording", str(self.wording))
+
+    @property
+    def distractor_range(self) -> tuple[int, int]:
+        """The fewest and the most distractors a scene gets (equal for a count)."""
+        count = self.n_distractors
+        return count if isinstance(count, tuple) else (count, count)
+
+    def to_json(self, omit_defaults: bool = False) -> dict[str, Any]:
+        """Plain JSON: ``n_distractors`` a count or ``[low, high]``, the three names or the sentence.
+
+        ``omit_defaults``: leave out the sampler, wording and split where they are labkit 0.4's (what
+        a dataset's meta.json and a training run's settings record, so older ones still match).
+        """
+        count = self.n_distractors
+        out = {"n_distractors": list(count) if isinstance(count, tuple) else count,
+               "distractor_sampler": self.distractor_sampler, "wording": self.wording, "split": self.split}
+        if omit_defaults:
+            out = {key: value for key, value in out.items() if key not in TASK_DEFAULTS or value != TASK_DEFAULTS[key]}
+        return out
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> Task:
+        """The task :meth:`to_json` wrote, or the one a record labkit stored holds; missing settings are defaults.
+
+        Records read: a dataset's ``meta.json`` (and its ``settings``), ``evaluate``'s result JSON, a
+        generalization row or training record (``task``, beside the training's ``split``), a training
+        run's settings (``validation_task``, else its ``n_distractors``), ``history.json`` and a
+        checkpoint's extras (their ``settings``), a Table 2 row (no task: the defaults). A record's
+        other keys are ignored; the task's settings are validated as :class:`Task` does.
+        """
+        if not isinstance(data, Mapping):
+            raise TaskError(f"a stored task is a JSON object with some of {', '.join(TASK_KEYS)}, got {shown(data)}")
+        stored = _stored_task(data)
+        return cls(**{key: stored[key] for key in TASK_KEYS if key in stored})
+
+    @classmethod
+    def from_cli(cls, args: argparse.Namespace) -> Task:
+        """The task of parsed :func:`add_task_options` (``distractors``, ``distractor_sampler``, ``wording``, ``split``)."""
+        return cls(args.distractors, args.distractor_sampler, args.wording, args.split)
+
+    def describe(self) -> str:
+        """One line: ``0-4 distractors (mixed), wording seen, split items-train``."""
+        low, high = self.distractor_range
+        count = f"{low}-{high}" if isinstance(self.n_distractors, tuple) else f"{low}"
+        plural = "" if count == "1" else "s"
+        wording = self.wording if self.wording in WORDINGS else repr(self.wording)  # a sentence of one's own, quoted
+        return f"{count} distractor{plural} ({self.distractor_sampler}), wording {wording}, split {self.split}"
+
+
+def _stored_task(data: Mapping[str, Any]) -> Mapping[str, Any]:
+    """Where in a stored record its task's settings are (see :meth:`Task.from_json`)."""
+    if "validation_task" in data:  # a training run's settings, its task beyond labkit 0.4's
+        if not isinstance(data["validation_task"], Mapping):
+            raise TaskError(f"validation_task is a JSON object of task settings, got {shown(data['validation_task'])}")
+        return data["validation_task"]
+    task = data.get("task")
+    if isinstance(task, Mapping):  # a generalization row; a training record keeps its split beside the task
+        return {"split": data["split"], **task} if "split" in data and "split" not in task else task
+    if not any(key in data for key in TASK_KEYS) and isinstance(data.get("settings"), Mapping):
+        return _stored_task(data["settings"])  # meta.json, history.json, a checkpoint's extras, a Table 2 row
+    return data
+
+
+def resolve_task(task: Task | None = None, **settings: Any) -> Task:
+    """``task``, or a :class:`Task` of ``settings`` (those that are None left at their defaults); never both."""
+    given = {key: value for key, value in settings.items() if value is not None}
+    if task is None:
+        return Task(**given)
+    if not isinstance(task, Task):
+        raise TypeError(f"task must be a labkit.tasks.Task, got {type(task).__name__}")
+    if given:
+        raise TypeError(f"give the task as task=Task(...) or as {', '.join(given)}, not both")
+    return task
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def parse_distractors(text: str) -> int | tuple[int, int]:
+    """``"N"`` or ``"LOW-HIGH"`` (a range drawn per episode), as the command line's ``--distractors`` takes it.
+
+    Only the form is read here; whether the values are valid, :class:`Task` says.
+    """
+    try:
+        parts = [int(part) for part in str(text).split("-")]
+    except ValueError:
+        parts = []
+    if len(parts) == 1:
+        return parts[0]
+    if len(parts) == 2:
+        return parts[0], parts[1]
+    raise TaskError(f"distractors is a count N or a range LOW-HIGH (e.g. 0-4), got {shown(text)}")
+
+
+def _distractors_argument(text: str) -> int | tuple[int, int]:
+    try:
+        return parse_distractors(text)
+    except TaskError as error:  # argparse shows only this error's message
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
+def add_distractors_option(parser: argparse.ArgumentParser, ranges: bool, default: int | None = DEFAULT_DISTRACTORS,
+                           help: str | None = None) -> None:
+    """``--distractors N`` (with ``ranges``: also ``LOW-HIGH``), read as :func:`parse_distractors` reads it.
+
+    Only the form is checked here; the :class:`Task` made of it says whether the values are valid.
+    """
+    said = f"distractors per scene, 0-{MAX_DISTRACTORS}" + (", or a range LOW-HIGH drawn per episode" if ranges else "")
+    parser.add_argument("--distractors", type=_distractors_argument if ranges else int, default=default,
+                        help=help or said + " (default: %(default)s)")
+
+
+def add_task_options(parser: argparse.ArgumentParser, ranges: bool) -> None:
+    """``--distractors`` (with ``ranges``: also ``LOW-HIGH``), ``--lookalikes``, ``--distractor-sampler``,
+    ``--wording``, ``--split``; :meth:`Task.from_cli` makes their :class:`Task` (after parsing, so a bad
+    value is the command's error, not argparse's)."""
+    add_distractors_option(parser, ranges)
+    parser.add_argument("--lookalikes", action="store_const", const="lookalike", dest="distractor_sampler",
+                        default=TASK_DEFAULTS["distractor_sampler"],
+                        help="distractors that share a color or a shape with the named object or container")
+    parser.add_argument("--distractor-sampler", choices=DISTRACTOR_SAMPLERS, dest="distractor_sampler",
+                        help="random (default), lookalike (= --lookalikes), or mixed: either, even odds per episode")
+    parser.add_argument("--wording", default=TASK_DEFAULTS["wording"], metavar="|".join(WORDINGS) + "|SENTENCE",
+                        help="template (default): the paper's sentence; seen: the wordings training may use; "
+                             "held-out: wordings no training uses; or one of your own with {pick} and {place}, "
+                             "e.g. 'move the {pick} to the {place}'")
+    parser.add_argument("--split", choices=list(SPLITS), default=TASK_DEFAULTS["split"],
+                        help="which object x container pairs the episodes ask for (default: all)")

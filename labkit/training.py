@@ -32,13 +32,17 @@ import numpy as np
 import torch
 
 from labkit import distributed
+from labkit.argcheck import non_negative_int, positive_int, seed_int
 from labkit.atomic import write_text
+from labkit.dataset import DemoDataset
 from labkit.devices import PRECISION_NAMES, resolve_device
 from labkit.distributed import Group
+from labkit.env import DEFAULT_IMAGE_SIZE_PX
 from labkit.evaluation import VALIDATION_SEED, evaluate
-from labkit.policy import CheckpointError, Policy, PolicyConfig, bc_loss, get_config, load_policy, normalize_pos
+from labkit.checkpoints import CheckpointError, load_policy, save_policy
+from labkit.policy import Policy, PolicyConfig, bc_loss, get_config, normalize_pos
 from labkit.progress import progress
-from labkit.tasks import TASK_DEFAULTS
+from labkit.tasks import Task, TaskError
 
 
 @dataclass(frozen=True)
@@ -54,7 +58,7 @@ class Recipe:
     lr_min: float = 1e-5
     precision: str = "auto"  # "auto": bf16 or fp16 autocast where the device supports it, else fp32 (autocast_dtype)
     keypoint_lr: float = 1e-2  # the language keypoints (labkit's addition) learn faster than the rest
-    observation_size: tuple[int, int] = (128, 256)  # what its demonstrations are rendered at (`experiment` collects it)
+    observation_size: tuple[int, int] = DEFAULT_IMAGE_SIZE_PX  # what its demonstrations are rendered at (`experiment` collects it)
 
 
 #: Epochs of the fast recipe (1000 demonstrations, validated every 2 epochs) and of the notebook
@@ -70,7 +74,7 @@ NOTEBOOK_EPOCHS = 7
 
 RECIPES: dict[str, Recipe] = {
     # §5.2 as the paper ran it: a GPU job (about 8 hours on an RTX 2080 Ti)
-    "paper": Recipe("paper", epochs=450, image_size=(128, 256), eval_every=10),
+    "paper": Recipe("paper", epochs=450, image_size=DEFAULT_IMAGE_SIZE_PX, eval_every=10),
     # session 3's CPU recipe (Table 2 of labkit 0.3.0): an hour of one core per row
     "cpu": Recipe("cpu", epochs=20, image_size=(64, 128), eval_every=5),
     # the default: 1000 demonstrations at 64x128, the network sees 32x64; minutes on 2 cores
@@ -183,8 +187,6 @@ class TrainResult:
 
 
 def _dataset(data, frames: int):
-    from labkit.demos import DemoDataset
-
     if isinstance(data, DemoDataset):
         return data if data.frames == frames else data.with_frames(frames)
     return DemoDataset(data, frames=frames)
@@ -223,13 +225,19 @@ def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_e
           n_distractors: int | tuple[int, int] | None = None) -> TrainResult:
     """Behavioural cloning of ``config`` ("ours", "no_embedding", "no_stacking", …) on demonstrations ``data``.
 
-    ``data``: a :class:`~labkit.demos.DemoDataset` or its folder. ``eval_every=0``: no rollouts.
+    ``data``: a :class:`~labkit.dataset.DemoDataset` or its folder. ``epochs`` at least 1;
+    ``eval_every=0``: no rollouts (and no ``best.pt``).
     ``device``: "auto" (CUDA, else MPS, else the CPU), "cpu", "cuda", "cuda:N" or "mps"
     (:func:`labkit.devices.resolve_device`); it trains at :func:`autocast_dtype`'s precision there.
     ``out``: a folder for checkpoints and history (resumes if it holds a run of the same settings).
     Validation rollouts ask what the data's episodes asked (:func:`data_task`); ``n_distractors``
     overrides their distractor count.
+
+    Every setting is checked before any training (:class:`labkit.argcheck.SettingError`,
+    :class:`labkit.tasks.TaskError`, and :class:`CheckpointError` for an ``out`` that holds a run
+    of other settings); nothing is written for a refused one.
     """
+    eval_episodes, seed = positive_int(eval_episodes, "eval_episodes"), seed_int(seed)
     run = _start(config, data, *resolve_schedule(recipe, epochs, eval_every), eval_episodes, seed, device, n_distractors)
     policy, group, out_dir = run.policy, run.group, Path(out) if out is not None else None
     start_epoch, history, best = 0, [], None
@@ -248,7 +256,7 @@ def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_e
             if best is None or record["success_rate"] >= best:  # a tie goes to the later, more trained one
                 best = record["success_rate"]
                 if out_dir is not None:
-                    policy.save(out_dir / "best.pt", extra={"epoch": epoch, "success_rate": best, "settings": run.settings})
+                    save_policy(policy, out_dir / "best.pt", extra={"epoch": epoch, "success_rate": best, "settings": run.settings})
         history.append(record)
         if out_dir is not None and group.main:
             _save_run(out_dir, policy, run.optimizer, run.schedule, run.settings, history, best, epoch == run.epochs,
@@ -275,7 +283,7 @@ class _Run:
     policy: Policy
     optimizer: torch.optim.Optimizer
     schedule: Any
-    task: dict[str, Any]  # what the validation rollouts ask
+    task: Task  # what the validation rollouts ask
     settings: dict[str, Any]  # everything that decides the run (a resumed run must match it)
     autocast: torch.dtype | None  # autocast_dtype: bf16, fp16 or None (fp32)
     scaler: torch.amp.GradScaler  # enabled for fp16 only; disabled, it passes the loss and step through
@@ -294,11 +302,12 @@ def _start(config, data, recipe: Recipe, epochs: int, eval_every: int, eval_epis
     total_steps = max(1, epochs * math.ceil(len(ds) / recipe.batch_size))
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=total_steps, eta_min=recipe.lr_min)
     task = data_task(ds, n_distractors)
+    recorded = task.to_json(omit_defaults=True)  # the count, and the sampler, wording and split beyond labkit 0.4's
     settings = {"config": dataclasses.asdict(config), "recipe": dataclasses.asdict(recipe), "epochs": epochs,
                 "eval_every": eval_every, "eval_episodes": eval_episodes, "seed": seed,
-                "n_distractors": task["n_distractors"], "data": _fingerprint(ds)}
-    if any(task[key] != default for key, default in TASK_DEFAULTS.items()):
-        settings["validation_task"] = task
+                "n_distractors": recorded["n_distractors"], "data": _fingerprint(ds)}
+    if len(recorded) > 1:  # whole, as Task.from_json reads it; a run of labkit 0.4's task records the count alone
+        settings["validation_task"] = task.to_json()
     autocast = autocast_dtype(recipe, dev)
     settings["precision"] = PRECISION_NAMES[autocast]  # fp32 and bf16 runs are different runs: never resumed as each other
     scaler = torch.amp.GradScaler(dev.type, enabled=needs_grad_scaler(autocast))
@@ -354,23 +363,27 @@ def _train_epoch(model, optimizer, schedule, ds, language: torch.Tensor, recipe:
             "train_s": round(time.perf_counter() - started, 2)}
 
 
-def data_task(ds, n_distractors: int | tuple[int, int] | None = None) -> dict[str, Any]:
-    """What a dataset's episodes asked (its meta.json): distractors, sampler, wording, split.
+def data_task(ds, n_distractors: int | tuple[int, int] | None = None) -> Task:
+    """What a dataset's episodes asked (its meta.json), with ``n_distractors`` in place of its count if given.
 
-    Validation asks the same, so a run trained for crowded tables is selected on crowded tables.
+    Validation asks the same, so a run trained for crowded tables is selected on crowded tables. A
+    count no episode of the data's split can be drawn with is a :class:`TaskError`, before any training.
     """
-    stored = ds.meta.get("settings") or {}
-    count = stored.get("n_distractors", 1) if n_distractors is None else n_distractors
-    return {"n_distractors": count,  # a count, or a [low, high] range (the env reads either)
-            **{key: stored.get(key, default) for key, default in TASK_DEFAULTS.items()}}
+    task = Task.from_json(ds.meta)  # a meta of labkit 0.4 (the count alone) asks the defaults beside it
+    if n_distractors is None:
+        return task
+    try:
+        return dataclasses.replace(task, n_distractors=n_distractors)
+    except TaskError as error:
+        raise TaskError(f"validation rollouts: {error}") from None
 
 
-def _validate(policy: Policy, episodes: int, task: dict[str, Any], exclude: set[int], dev: torch.device) -> dict[str, Any]:
+def _validate(policy: Policy, episodes: int, task: Task, exclude: set[int], dev: torch.device) -> dict[str, Any]:
     """Success rate over ``episodes`` validation rollouts (seeds from VALIDATION_SEED, never a demo's)."""
     started = time.perf_counter()
     policy.cpu()
-    result = evaluate(policy, episodes=episodes, seed=VALIDATION_SEED, exclude_seeds=exclude, keep_rollouts=False,
-                      **task)
+    result = evaluate(policy, episodes=episodes, seed=VALIDATION_SEED, task=task, exclude_seeds=exclude,
+                      keep_rollouts=False)
     policy.to(dev)
     return {"success_rate": result["success_rate"], "eval_s": round(time.perf_counter() - started, 2)}
 
@@ -387,15 +400,19 @@ def _save_run(out_dir: Path, policy: Policy, optimizer, schedule, settings: dict
         state.update(optimizer=optimizer.state_dict(), schedule=schedule.state_dict())
         if scaler is not None and scaler.is_enabled():  # fp16: the loss scale it had found
             state["scaler"] = scaler.state_dict()
-    policy.save(out_dir / "last.pt", extra=state)
+    save_policy(policy, out_dir / "last.pt", extra=state)
     write_text(out_dir / "history.json",
                json.dumps({"settings": settings, "history": history, "best_success": best}, indent=1) + "\n")
 
 
 def _resume(last: Path, settings: dict[str, Any], policy: Policy, optimizer, schedule, scaler=None):
     """Load the state of an interrupted run; refuse one trained with other settings."""
-    payload = torch.load(last, map_location="cpu", weights_only=True)
-    extra = payload.get("extra", {})
+    try:
+        payload = torch.load(last, map_location="cpu", weights_only=True)
+    except Exception as error:  # a truncated or foreign file where a run's last.pt should be
+        raise CheckpointError(f"{last} is not a readable labkit checkpoint ({error.__class__.__name__}); "
+                              f"use another --out folder, or delete it to start over") from None
+    extra = payload.get("extra", {}) if isinstance(payload, dict) else {}
     stored = json.loads(json.dumps(extra.get("settings") or {}))
     wanted = json.loads(json.dumps(settings))
     if stored != wanted:
@@ -420,6 +437,6 @@ def resolve_schedule(recipe: str | Recipe = DEFAULT_RECIPE, epochs: int | None =
     (:func:`labkit.course.cache.cached_train`).
     """
     recipe = get_recipe(recipe)
-    epochs = recipe.epochs if epochs is None else int(epochs)
-    eval_every = recipe.eval_every if eval_every is None else int(eval_every)
+    epochs = positive_int(recipe.epochs if epochs is None else epochs, "epochs")
+    eval_every = non_negative_int(recipe.eval_every if eval_every is None else eval_every, "eval_every (0: no rollouts)")
     return recipe, epochs, eval_every

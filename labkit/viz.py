@@ -20,6 +20,8 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
 from labkit import catalog
+from labkit.argcheck import positive_int
+from labkit.env import CAMERAS, camera_matrices, render_item
 
 
 def _finish(fig: Figure) -> Figure:
@@ -89,8 +91,6 @@ def film_strip(frames: Sequence[Mapping[str, np.ndarray]], view: str = "front",
 
 def show_catalog(size_px: int = 96) -> Figure:
     """Every shape of Table 1, rendered alone on the table: objects on top, containers below."""
-    from labkit.env import render_item  # the simulator is only needed for this figure
-
     fig, axes = plt.subplots(2, 5, figsize=(11, 4.6), constrained_layout=True)
     roles = ((catalog.OBJECT_COLORS, catalog.OBJECT_SHAPES), (catalog.CONTAINER_COLORS, catalog.CONTAINER_SHAPES))
     for row, (colors, shapes) in enumerate(roles):
@@ -282,8 +282,7 @@ def replay_frame(obs: Mapping[str, np.ndarray], mask_overlay: bool = False, scal
     a white band above the views. The replay widget and :func:`labkit.widgets.save_animation` show
     these frames.
     """
-    if isinstance(scale, bool) or not isinstance(scale, (int, np.integer)) or scale < 1:
-        raise ValueError(f"scale is a whole enlargement factor of at least 1, got {scale!r}")
+    positive_int(scale, "scale (a whole enlargement factor)")
     views = []
     for view in ("top", "front"):
         rgb = np.asarray(obs[f"rgb_{view}"], dtype=np.uint8)
@@ -303,7 +302,7 @@ def replay_frame(obs: Mapping[str, np.ndarray], mask_overlay: bool = False, scal
 
 
 def rollout_outcome(rollout) -> str:
-    """How a :class:`labkit.evaluation.Rollout` ended, in words: ``success`` or ``failure: why``."""
+    """How a :class:`labkit.rollouts.Rollout` ended, in words: ``success`` or ``failure: why``."""
     if rollout.success:
         return "success"
     why = rollout.failure or f"not in the container after {len(rollout.actions)} action(s)"
@@ -378,8 +377,6 @@ def world_to_pixels(points_m: np.ndarray, view: str, image_size: tuple[int, int]
 
     The same camera matrices the simulator renders with (``labkit.env.CAMERAS``).
     """
-    from labkit.env import CAMERAS, camera_matrices
-
     if view not in CAMERAS:
         raise ValueError(f"view must be one of {', '.join(CAMERAS)}, got {view!r}")
     h, w = image_size
@@ -444,13 +441,11 @@ def explained_rollout(rollout, explanations: Sequence[Mapping], env_views: Seque
     white; the red cross is where the policy sent the tip; the numbered circles are the keypoints
     (``explanations[t]`` from :meth:`labkit.Policy.explain` on the observations up to t).
     """
-    from labkit.catalog import parse_instruction, semantic_id
-
     if not rollout.actions:
         raise ValueError("this rollout took no action: there is nothing to explain")
     if len(explanations) != len(rollout.actions):
         raise ValueError(f"need one explanation per action ({len(rollout.actions)}), got {len(explanations)}")
-    named = parse_instruction(rollout.instruction)
+    named = catalog.parse_instruction(rollout.instruction)
     steps = len(rollout.actions)
     fig = plt.figure(figsize=(2.6 * steps, 2.2 * len(env_views) + 0.9), constrained_layout=True)
     fig.suptitle(f"{rollout.instruction!r} (seed {rollout.seed}): {rollout_outcome(rollout)}", fontsize=9)
@@ -462,7 +457,7 @@ def explained_rollout(rollout, explanations: Sequence[Mapping], env_views: Seque
             ax = axes[row, t]
             rgb, mask = np.asarray(obs[f"rgb_{view}"]), np.asarray(obs[f"seg_{view}"])
             image = rgb.copy()
-            image[mask_edges(mask == semantic_id(target)) & (mask == semantic_id(target))] = 255
+            image[mask_edges(mask == catalog.semantic_id(target)) & (mask == catalog.semantic_id(target))] = 255
             ax.imshow(image)
             ax.set_axis_off()
             r, c = world_to_pixels(np.asarray(action["pos"])[None], view, rgb.shape[:2])[0]
@@ -494,9 +489,9 @@ def generalization_chart(table: Mapping) -> Figure:
 
     ``table`` is what :func:`labkit.generalization.load_results` returns.
     """
-    from labkit.generalization import table_rows
+    from labkit.generalization import generalization_rows  # imports torch: the other figures here do without it
 
-    rows = table_rows(table)
+    rows = generalization_rows(table)
     fig, ax = plt.subplots(figsize=(7.5, 0.45 * len(rows) + 1.0), constrained_layout=True)
     for y, row in enumerate(rows):
         for result, offset, style in ((row, -0.15, dict(color="C0", marker="o")),

@@ -7,7 +7,7 @@ Two ``ipywidgets`` boxes, used in notebooks 06 and 07:
   traceback), dropdowns for the object's and the container's color and shape that fill the box,
   the number of distractors, the seed, who acts (the oracle or a loaded policy), a Run button and
   a progress bar. Run rolls one episode out and shows it in a :class:`RolloutReplay` below.
-* :class:`RolloutReplay` — any recorded :class:`labkit.evaluation.Rollout` (oracle, policy, or
+* :class:`RolloutReplay` — any recorded :class:`labkit.rollouts.Rollout` (oracle, policy, or
   loaded from disk): both camera views side by side with an optional mask overlay, play/pause and
   a step slider, the action taken at each step, the end-effector state, and a success or failure
   banner. :meth:`RolloutReplay.save` (and :func:`save_animation`) writes a GIF or an MP4 for a
@@ -35,6 +35,7 @@ import shutil
 import subprocess
 import tempfile
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -42,12 +43,14 @@ import ipywidgets as widgets
 import numpy as np
 
 from labkit import catalog, viz
+from labkit.argcheck import int_in_range, positive_int
 from labkit.atomic import atomic_write
 from labkit.catalog import Instruction, InstructionError, format_instruction, parse_instruction
-from labkit.env import MAX_DISTRACTORS, PutInEnv
-from labkit.evaluation import Rollout
-from labkit.evaluation import rollout as roll_out
-from labkit.oracle import ACTIONS_PER_EPISODE, Oracle, describe_action
+from labkit.env import DEFAULT_IMAGE_SIZE_PX, MAX_DISTRACTORS, PutInEnv
+from labkit.oracle import Oracle, describe_action
+from labkit.rollouts import ACTIONS_PER_EPISODE, Rollout
+from labkit.rollouts import rollout as roll_out
+from labkit.tasks import DEFAULT_DISTRACTORS, Task
 
 __all__ = ["InstructionPanel", "RolloutReplay", "save_animation", "SAVE_FORMATS", "DEFAULT_INSTRUCTION"]
 
@@ -79,7 +82,7 @@ ERROR_COLOR = "#b00020"
 def _check_rollout(rollout: Rollout) -> Rollout:
     """A rollout the replay can show: a ``Rollout`` with frames and one action between each two."""
     if not isinstance(rollout, Rollout):
-        raise TypeError(f"a replay shows a labkit.evaluation.Rollout (or the path of one saved with "
+        raise TypeError(f"a replay shows a labkit.rollouts.Rollout (or the path of one saved with "
                         f"Rollout.save), got {type(rollout).__name__}")
     if not rollout.observations:
         raise ValueError("this rollout has no observations (frames) to replay; a rollout holds the first "
@@ -126,10 +129,7 @@ def step_caption(rollout: Rollout, t: int) -> str:
 
 
 def _check_duration(frame_duration_ms: int) -> int:
-    if isinstance(frame_duration_ms, bool) or not isinstance(frame_duration_ms, (int, np.integer)) \
-            or frame_duration_ms < 1:
-        raise ValueError(f"frame_duration_ms is a whole number of milliseconds >= 1, got {frame_duration_ms!r}")
-    return int(frame_duration_ms)
+    return positive_int(frame_duration_ms, "frame_duration_ms (a whole number of milliseconds)")
 
 
 def save_animation(rollout: Rollout | str | Path, path: str | Path, mask_overlay: bool = False,
@@ -213,7 +213,7 @@ def _error_html(message: str) -> str:
 class RolloutReplay(widgets.VBox):
     """Scrub through a recorded rollout: both views, the action at each step, the outcome.
 
-    ``RolloutReplay(rollout)`` takes a :class:`labkit.evaluation.Rollout` or the path of one saved
+    ``RolloutReplay(rollout)`` takes a :class:`labkit.rollouts.Rollout` or the path of one saved
     with ``Rollout.save``. Assign ``replay.rollout = other`` to show another one in the same place.
     Its parts are attributes, so code (and tests) can drive it as a student would: ``slider``
     (the step shown), ``play``, ``mask_overlay`` (a checkbox), ``image``, ``step_info``, ``banner``,
@@ -356,7 +356,7 @@ def _policy_name(policy: Any) -> str:
 def _as_policy(policy: Any) -> Any:
     """``policy`` itself, or the checkpoint it names loaded; a clear error for anything that cannot act."""
     if isinstance(policy, (str, Path)):
-        from labkit.policy import load_policy
+        from labkit.checkpoints import load_policy  # torch only for a checkpoint: the oracle's panel runs without it
 
         policy = load_policy(policy)
     if policy is not None and not callable(getattr(policy, "act", None)):
@@ -365,16 +365,18 @@ def _as_policy(policy: Any) -> Any:
     return policy
 
 
-def _check_choices(policy: Any, actor: str | None, n_distractors: int, seed: int) -> tuple[list[str], str]:
-    """The actors a panel offers and the one it starts with; a clear error for a bad actor, count or seed."""
+def _check_choices(policy: Any, actor: str | None, n_distractors: int, seed: int) -> tuple[list[str], str, Task]:
+    """The actors a panel offers, the one it starts with and its task; a clear error for a bad actor, count or seed."""
     actors = [ORACLE] + ([POLICY] if policy is not None else [])
     actor = actor or (POLICY if policy is not None else ORACLE)
     if actor not in actors:
         raise ValueError(f"actor must be one of {actors} (a policy acts only when one is given), got {actor!r}")
-    for name, value, top in (("n_distractors", n_distractors, MAX_DISTRACTORS), ("seed", seed, MAX_SEED)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 0 <= value <= top:
-            raise ValueError(f"{name} must be an integer from 0 to {top}, got {value!r}")
-    return actors, actor
+    task = Task(n_distractors=n_distractors)
+    if isinstance(task.n_distractors, tuple):
+        raise ValueError(f"n_distractors must be an integer from 0 to {MAX_DISTRACTORS} (a panel's box holds one "
+                         f"count, not a range), got {n_distractors!r}")
+    int_in_range(seed, "seed", 0, MAX_SEED)
+    return actors, actor, task
 
 
 class InstructionPanel(widgets.VBox):
@@ -395,10 +397,11 @@ class InstructionPanel(widgets.VBox):
     elsewhere rather than ``panel.replay`` a second time (see :class:`RolloutReplay`).
     """
 
-    def __init__(self, policy: Any = None, *, instruction: str = DEFAULT_INSTRUCTION, n_distractors: int = 1,
-                 seed: int = 0, image_size: tuple[int, int] = (128, 256), actor: str | None = None) -> None:
+    def __init__(self, policy: Any = None, *, instruction: str = DEFAULT_INSTRUCTION,
+                 n_distractors: int = DEFAULT_DISTRACTORS, seed: int = 0,
+                 image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE_PX, actor: str | None = None) -> None:
         policy = _as_policy(policy)
-        actors, actor = _check_choices(policy, actor, n_distractors, seed)
+        actors, actor, self.task = _check_choices(policy, actor, n_distractors, seed)
         parsed = parse_instruction(instruction)
         self.policy = policy
         self.image_size = tuple(image_size)
@@ -495,11 +498,13 @@ class InstructionPanel(widgets.VBox):
 
     def _env_for(self, image_size: tuple[int, int]) -> PutInEnv:
         """The panel's simulator for the chosen distractors and image size (rebuilt when they change)."""
-        n = int(self.distractors.value)
-        if self.env is None or self.env.n_distractors != n or self.env.image_size != tuple(image_size):
+        n = int(self.distractors.value)  # the box holds 0 to MAX_DISTRACTORS
+        if n != self.task.n_distractors:
+            self.task = replace(self.task, n_distractors=n)
+        if self.env is None or self.env.task != self.task or self.env.image_size != tuple(image_size):
             if self.env is not None:
                 self.env.close()
-            self.env = PutInEnv(n_distractors=n, image_size=tuple(image_size))
+            self.env = PutInEnv(task=self.task, image_size=tuple(image_size))
         return self.env
 
     def _acting(self) -> tuple[Callable[[list[dict[str, np.ndarray]], str], dict[str, Any]], PutInEnv, int | None]:

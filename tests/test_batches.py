@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from labkit.demos import DemoDataset, collect_demos
+from labkit.dataset import DemoDataset, collect_demos
 from labkit.policy import Policy, get_config, shrink
 
 

@@ -1,6 +1,7 @@
 """The content cache: same settings → same folder and no new work; other settings → another folder."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -13,6 +14,7 @@ TINY = Recipe("tiny", epochs=2, image_size=(16, 32), eval_every=0, batch_size=4)
 @pytest.fixture()
 def tmp_cache(tmp_path, monkeypatch):
     monkeypatch.setattr(cache, "data_dir", lambda: tmp_path / "data")
+    monkeypatch.delenv(cache.CACHE_ENV, raising=False)  # a cache moved elsewhere for the whole run
     monkeypatch.chdir(tmp_path)
     return tmp_path / "data" / "cache"
 
@@ -26,6 +28,40 @@ def test_hash_depends_on_settings_only():
     assert a == cache.settings_hash({"seed": 0, "n": 3})  # key order does not matter
     assert a != cache.settings_hash({"n": 3, "seed": 1})
     assert len(a) == cache.HASH_CHARS
+
+
+#: The folders the notebooks' defaults name (labkit 0.6.0), recorded before their settings came from a
+#: labkit.tasks.Task: every existing cache (data/cache/ of each student) must keep its name.
+NOTEBOOK_FOLDERS = ["demos-29787e17f040",
+                    "train-740e2efad106", "train-687f4239744f", "train-852e52a29c0f",  # fp32: ours, no_embedding, no_stacking
+                    "train-df68658db1d8", "train-08f5b86abe5d", "train-1c8d03a80e1c"]  # bf16
+#: The settings of the notebooks' demonstrations, as their meta.json holds them.
+NOTEBOOK_DEMO_SETTINGS = {
+    "action_budget": 8, "episode_seed": "numpy.random.SeedSequence([seed, attempt]).generate_state(1)[0]",
+    "format_version": 1, "image_size": [64, 128], "move_step_budget": 480, "n_distractors": 1,
+    "oracle": {"approach_height_m": 0.1, "press_depth_m": 0.04, "xy_noise_m": 0.003, "yaw_noise_rad": 0.05,
+               "z_noise_m": 0.003},
+    "renderer": "tiny_renderer", "seed": 0}
+
+
+def test_the_notebooks_cache_folders_keep_their_names(tmp_cache, monkeypatch):
+    from types import SimpleNamespace
+
+    import labkit
+    import labkit.dataset
+    import labkit.training
+
+    monkeypatch.setattr(labkit, "__version__", "0.6.0")  # the names were recorded with it
+    named = []
+    monkeypatch.setattr(labkit.dataset, "collect_demos", lambda path, *a, **k: named.append(Path(path).name))
+    monkeypatch.setattr(labkit.training, "train", lambda *a, out, **k: named.append(Path(out).name))
+    cache.cached_demos()
+    demos = SimpleNamespace(meta={"settings": NOTEBOOK_DEMO_SETTINGS}, episodes=cache.NOTEBOOK_DEMOS)
+    for precision in ("fp32", "bf16"):
+        monkeypatch.setenv("LABKIT_PRECISION", precision)
+        for config in ("ours", "no_embedding", "no_stacking"):
+            cache.cached_train(config, demos, device="cpu")
+    assert named == NOTEBOOK_FOLDERS
 
 
 def test_demos_hit_and_miss(tmp_cache, capsys):

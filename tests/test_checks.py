@@ -388,7 +388,7 @@ def test_mean_pool(capsys: pytest.CaptureFixture[str]) -> None:
 # --------------------------------------------------------------------------- notebook 07
 
 def test_check_success_interval(capsys: pytest.CaptureFixture[str]) -> None:
-    from labkit.evaluation import Z_95, success_interval
+    from labkit.stats import Z_95, success_interval
 
     passes(checks.check_success_interval, success_interval, capsys)
 
@@ -404,7 +404,7 @@ def test_check_success_interval(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_check_average_success(capsys: pytest.CaptureFixture[str]) -> None:
-    from labkit.experiment import average_success
+    from labkit.stats import average_success
 
     passes(checks.check_average_success, average_success, capsys)
 
@@ -450,12 +450,10 @@ def test_check_wording_of(capsys: pytest.CaptureFixture[str]) -> None:
     fails(checks.check_wording_of, lambda sentence, i: sentence, "keeps '\\{pick\\}' and '\\{place\\}'")
 
 
-#: The limit is a SIGALRM alarm: where there is none (Windows) a check runs unlimited, and an answer
-#: that loops forever would hang these tests (the fallback is tested in tests/test_portability.py).
-needs_alarm = pytest.mark.skipif(not hasattr(__import__("signal"), "SIGALRM"), reason="no SIGALRM (Windows)")
+# The limit needs no SIGALRM (labkit 0.7): the answer runs in a thread the check watches, on every
+# platform (tests/test_attacks_checks.py attacks it: bare-except loops, other threads, no SIGALRM).
 
 
-@needs_alarm
 def test_a_check_stops_an_answer_that_loops_forever(monkeypatch: pytest.MonkeyPatch) -> None:
     from labkit.course.checks import common
 
@@ -469,7 +467,6 @@ def test_a_check_stops_an_answer_that_loops_forever(monkeypatch: pytest.MonkeyPa
         checks.check_release_rule(my_release_rule)
 
 
-@needs_alarm
 def test_the_limit_is_not_swallowed_by_the_answer(monkeypatch: pytest.MonkeyPatch) -> None:
     """An answer that catches every Exception in its loop is stopped all the same."""
     from labkit.course.checks import common
@@ -487,24 +484,25 @@ def test_the_limit_is_not_swallowed_by_the_answer(monkeypatch: pytest.MonkeyPatc
         checks.check_cosine_similarity(my_cosine_similarity)
 
 
-@needs_alarm
 def test_the_limit_leaves_the_alarm_as_it_was(capsys: pytest.CaptureFixture[str]) -> None:
     import signal
 
+    if not hasattr(signal, "SIGALRM"):
+        pytest.skip("no SIGALRM to leave alone (Windows)")
     before = signal.getsignal(signal.SIGALRM)
-    passes(checks.check_success_interval, evaluation_success_interval(), capsys)
+    passes(checks.check_success_interval, stats_success_interval(), capsys)
     assert signal.getsignal(signal.SIGALRM) is before
     assert signal.getitimer(signal.ITIMER_REAL) == (0.0, 0.0)
 
 
-def test_outside_the_main_thread_a_check_runs_without_a_limit(capsys: pytest.CaptureFixture[str]) -> None:
+def test_a_check_runs_outside_the_main_thread(capsys: pytest.CaptureFixture[str]) -> None:
     import threading
 
     errors: list[BaseException] = []
 
     def run() -> None:
         try:
-            checks.check_success_interval(evaluation_success_interval())
+            checks.check_success_interval(stats_success_interval())
         except BaseException as error:  # noqa: BLE001 - reported below
             errors.append(error)
 
@@ -522,7 +520,7 @@ def test_every_check_has_a_time_limit() -> None:
             assert check.__code__.co_name == "limited" and check.__wrapped__.__name__ == name, f"{name} has no @time_limit"
 
 
-def evaluation_success_interval():
-    from labkit.evaluation import success_interval
+def stats_success_interval():
+    from labkit.stats import success_interval
 
     return success_interval

@@ -15,9 +15,9 @@ import pytest
 from nbformat.v4 import new_code_cell, new_markdown_cell, new_notebook
 
 from labkit.course import coursekit
+from labkit.course.checks import exercise
 from labkit.course.coursekit import (
     DEFAULT_HINT,
-    exercise,
     strip_solutions,
     student_notebook,
     sync_check,
@@ -238,7 +238,7 @@ def exercise_notebook() -> nbformat.NotebookNode:
         new_code_cell("import numpy as np"),
         new_code_cell(ANSWER.replace("def area", "def my_area")),
         new_code_cell("checks.check_area(my_area)"),
-        new_code_cell("area = coursekit.exercise(my_area, reference_area)\nprint(area(2, 3))"),
+        new_code_cell("area = checks.exercise(my_area, reference_area)\nprint(area(2, 3))"),
         new_markdown_cell("## Homework"),
         new_code_cell("def my_volume(w, h, d):\n    ### BEGIN SOLUTION\n    return w * h * d\n    ### END SOLUTION"),
         new_code_cell("print(my_volume(1, 2, 3))\n### BEGIN HIDDEN TESTS\nassert my_volume(1, 2, 3) == 6\n"
@@ -542,7 +542,7 @@ def _structure(nb: nbformat.NotebookNode) -> tuple[list[str], list[str], bool]:
     pytest.param(p, id=p.name, marks=[pytest.mark.xfail(strict=True, reason=PENDING[p.name])] if p.name in PENDING else [])
     for p in COURSE])
 def test_notebook_has_checked_exercises_and_homework(path: Path) -> None:
-    """2-4 exercises, each followed by its labkit.checks cell (tagged to raise), then a homework."""
+    """2-4 exercises, each followed by its labkit.course.checks cell (tagged to raise), then a homework."""
     called, problems, homework = _structure(nbformat.read(path, as_version=4))
     assert problems == []
     assert 2 <= len(called) <= 4, called
@@ -581,7 +581,7 @@ def test_relative_paths_drops_the_checkout() -> None:
 def test_execute_notebook_stores_relative_tracebacks(tmp_path: Path) -> None:
     """An error raised inside labkit is stored with labkit/… paths, not this machine's checkout."""
     path = tmp_path / "raises.ipynb"
-    nbformat.write(new_notebook(cells=[new_code_cell("from labkit import checks\nchecks.check_success_interval(None)")]),
+    nbformat.write(new_notebook(cells=[new_code_cell("from labkit.course import checks\nchecks.check_success_interval(None)")]),
                    path)
     nb = nbformat.read(path, as_version=4)
     nb.cells[0].metadata["tags"] = [coursekit.RAISES_TAG]

@@ -16,7 +16,10 @@ import torch
 import labkit
 from labkit import catalog
 from labkit import episodes as ep
-from labkit.demos import DemoDataset, DemoFormatError, SettingsMismatchError, collect_demos, episode_seed
+from labkit import rollouts
+from labkit.dataset import DemoDataset, collect_demos
+from labkit.demos import SettingsMismatchError, episode_seed
+from labkit.rollouts import DemoFormatError
 
 SMALL = (32, 64)
 N = 8
@@ -61,7 +64,7 @@ def test_layout_on_disk(reference):
     assert names[-1] == "meta.json" and len([n for n in names if n.endswith(".npz")]) == N
     meta = json.loads((reference / "meta.json").read_text())
     s = meta["settings"]
-    assert (s["format_version"], s["image_size"], s["n_distractors"], s["seed"]) == (ep.FORMAT_VERSION, list(SMALL), 1, 0)
+    assert (s["format_version"], s["image_size"], s["n_distractors"], s["seed"]) == (rollouts.FORMAT_VERSION, list(SMALL), 1, 0)
     assert s["renderer"] == labkit.env.RENDERER and meta["labkit_version"] == labkit.__version__
     assert meta["complete"] and meta["n"] == N
     with np.load(reference / names[0]) as z:
@@ -169,7 +172,7 @@ def test_a_damaged_episode_file_is_named(reference, tmp_path, damage):
         with np.load(victim) as z:
             arrays = dict(z)
         arrays["rgb_top"] = arrays["rgb_top"][:, :16]
-        ep.write_npz_atomic(victim, arrays)
+        rollouts.write_npz_atomic(victim, arrays)
     with pytest.raises(DemoFormatError, match=victim.name):
         DemoDataset(tmp_path / "d")
 
@@ -196,7 +199,7 @@ def test_items_are_transitions_as_tensors(reference):
 def test_frame_stacking_is_indexing_not_copies(reference):
     flat, stacked = DemoDataset(reference, frames=1), DemoDataset(reference, frames=3)
     assert stacked.nbytes == flat.nbytes  # observations stored once, whatever `frames` is
-    assert stacked.obs["rgb_top"].shape[0] == N * ep.OBSERVATIONS_PER_EPISODE
+    assert stacked.obs["rgb_top"].shape[0] == N * rollouts.OBSERVATIONS_PER_EPISODE
     assert stacked.frame_index.shape == (4 * N, 3)
     observations, _ = stacked.episode(2)
     for step, frames in [(0, [0, 0, 0]), (1, [0, 0, 1]), (2, [0, 1, 2]), (3, [1, 2, 3])]:
@@ -237,5 +240,19 @@ def test_cli_collects_and_refuses_other_settings(reference, tmp_path, capsys):
     assert main(["collect", "--n", str(N), "--out", str(tmp_path / "d"), "--image-size", size]) == 0
     assert f"{N} demos kept" in capsys.readouterr().out
     assert main(["collect", "--n", str(N), "--out", str(tmp_path / "d"), "--image-size", size,
-                 "--distractors", "2"]) == 1
+                 "--distractors", "2"]) == 2  # a refused setting: exit 2, as every command
     assert "n_distractors: folder has 1, this run asks for 2" in capsys.readouterr().err
+
+
+def test_collection_imports_no_torch_in_the_parent_nor_in_its_workers(tmp_path):
+    """A collection worker must not load torch (about 450 MiB per process): not by importing labkit.demos
+    (a fresh interpreter), and not in a worker of the pool collect starts (asked from inside it)."""
+    code = ("import sys\nimport labkit.demos, labkit.shards\nassert 'torch' not in sys.modules\n"
+            "from labkit import demos, episodes\nfrom concurrent.futures import ProcessPoolExecutor\n"
+            f"pool = ProcessPoolExecutor(1, mp_context=demos._WorkerContext(), initializer=episodes.init_pool_worker, "
+            f"initargs=({{'image_size': (16, 32)}}, {str(tmp_path)!r}, 0))\n"
+            "print(pool.submit(eval, \"'torch' in __import__('sys').modules\").result())\npool.shutdown()\n")
+    done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.split() == ["False"], done.stdout
+

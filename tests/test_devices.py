@@ -136,7 +136,7 @@ def test_evaluate_says_its_device_on_stderr(capsys):
 
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory):
-    from labkit.demos import collect_demos
+    from labkit.dataset import collect_demos
 
     folder = tmp_path_factory.mktemp("demos")
     collect_demos(folder, 2, seed=0, workers=1, image_size=(32, 64))

@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from labkit.demos import collect_demos
+from labkit.dataset import collect_demos
 from labkit.env import PutInEnv
-from labkit.policy import load_policy
+from labkit.checkpoints import load_policy
 from labkit.training import train
 
 REPO = Path(__file__).resolve().parents[1]

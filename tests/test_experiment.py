@@ -63,7 +63,7 @@ def test_rows_of_another_config_are_retrained():
 
 
 def test_kept_failures_replace_a_rows_earlier_ones(tmp_path):
-    from labkit.experiment import keep_failures
+    from labkit.failures import keep_failures
 
     (tmp_path / "ours_seed7.npz").write_bytes(b"from an earlier run")
     (tmp_path / "no_stacking_seed7.npz").write_bytes(b"another row's")

@@ -3,11 +3,12 @@
 import numpy as np
 import pytest
 
-from labkit import experiment, viz
+from labkit import failures, stats, viz
 from labkit.env import PutInEnv
-from labkit.evaluation import Rollout, rollout, target_errors
+from labkit.evaluation import target_errors
 from labkit.oracle import Oracle
 from labkit.policy import Policy, get_config
+from labkit.rollouts import Rollout, rollout
 
 
 def _oracle_rollout(seed: int, spoil_step: int | None = None, offset_m: float = 0.0) -> Rollout:
@@ -27,16 +28,16 @@ def _oracle_rollout(seed: int, spoil_step: int | None = None, offset_m: float = 
 
 
 def test_an_oracle_episode_has_no_wrong_move():
-    assert experiment.first_wrong_move(_oracle_rollout(3)) is None
-    assert experiment.wrong_move_cause(None).startswith("no wrong move")
+    assert failures.first_wrong_move(_oracle_rollout(3)) is None
+    assert failures.wrong_move_cause(None).startswith("no wrong move")
 
 
 def test_the_first_wrong_move_is_found_and_measured():
     spoiled = _oracle_rollout(3, spoil_step=0, offset_m=0.08)
-    move = experiment.first_wrong_move(spoiled)
+    move = failures.first_wrong_move(spoiled)
     assert move["step"] == 0 and move["error_mm"] == pytest.approx(80, abs=8)  # the oracle's noise is 3 mm
     assert move["for"] == spoiled.instruction.split(" into ")[0].removeprefix("put the ")
-    assert isinstance(experiment.wrong_move_cause(move), str)
+    assert isinstance(failures.wrong_move_cause(move), str)
 
 
 def test_a_rollout_of_another_scene_is_refused():
@@ -44,21 +45,21 @@ def test_a_rollout_of_another_scene_is_refused():
     other.instruction = "put the red block into the green bowl"
     other.seed = 4
     with pytest.raises(ValueError, match="not this rollout's scene"):
-        experiment.first_wrong_move(other)
+        failures.first_wrong_move(other)
 
 
 def test_causes_read_the_move():
     base = {"step": 0, "for": "red star", "error_mm": 80.0, "nearest": "red star", "nearest_mm": 70.0,
             "midpoint_mm": {"blue star": 10.0}}
-    assert experiment.wrong_move_cause(base).startswith("split between look-alikes")
-    assert experiment.wrong_move_cause(dict(base, midpoint_mm={})) == "went to no item (lost)"  # 70 mm from all
+    assert failures.wrong_move_cause(base).startswith("split between look-alikes")
+    assert failures.wrong_move_cause(dict(base, midpoint_mm={})) == "went to no item (lost)"  # 70 mm from all
     near = dict(base, nearest_mm=25.0, error_mm=30.0)
-    assert experiment.wrong_move_cause(dict(near, midpoint_mm={})).startswith("imprecise")
-    assert experiment.wrong_move_cause(dict(near, nearest="blue star", midpoint_mm={"blue star": 60.0})) == \
+    assert failures.wrong_move_cause(dict(near, midpoint_mm={})).startswith("imprecise")
+    assert failures.wrong_move_cause(dict(near, nearest="blue star", midpoint_mm={"blue star": 60.0})) == \
         "went for a look-alike"
-    assert experiment.wrong_move_cause(dict(near, nearest="pink pan", midpoint_mm={})) == "went for another item"
-    assert experiment.lookalikes(("red", "star"), [("red", "star"), ("blue", "star"), ("red", "block"),
-                                                   ("cyan", "round")]) == [("blue", "star"), ("red", "block")]
+    assert failures.wrong_move_cause(dict(near, nearest="pink pan", midpoint_mm={})) == "went for another item"
+    assert failures.scene_lookalikes(("red", "star"), [("red", "star"), ("blue", "star"), ("red", "block"),
+                                                         ("cyan", "round")]) == [("blue", "star"), ("red", "block")]
 
 
 def test_explanations_and_their_figures():
@@ -66,7 +67,7 @@ def test_explanations_and_their_figures():
     env = PutInEnv(image_size=(32, 64))
     result = rollout(env, policy.act, 3, max_actions=2)
     env.close()
-    explanations = experiment.explain_rollout(policy, result)
+    explanations = failures.explain_rollout(policy, result)
     assert len(explanations) == 2
     k = policy.config.keypoints
     assert explanations[0]["keypoints"]["top"].shape == (k, 2)
@@ -125,7 +126,7 @@ def test_target_errors_of_the_oracle_are_its_noise():
 
 
 def test_expected_best_flatters_a_constant_policy():
-    assert experiment.expected_best(0.5, 1, 40) == pytest.approx(0.5, abs=0.01)
-    assert experiment.expected_best(0.5, 45, 40) > 0.6
+    assert stats.expected_best(0.5, 1, 40) == pytest.approx(0.5, abs=0.01)
+    assert stats.expected_best(0.5, 45, 40) > 0.6
     with pytest.raises(ValueError, match="0 <= p <= 1"):
-        experiment.expected_best(1.5, 3, 40)
+        stats.expected_best(1.5, 3, 40)

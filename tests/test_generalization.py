@@ -91,7 +91,7 @@ def test_collect_command_takes_ranges_lookalikes_wordings_and_splits(tmp_path, c
     with pytest.raises(SystemExit):
         main(["collect", "--n", "2", "--out", str(tmp_path / "e"), "--distractors", "4-"])
     assert "a count N or a range LOW-HIGH" in capsys.readouterr().err
-    assert main(["collect", "--n", "2", "--out", str(tmp_path / "f"), "--distractors", "3-1"]) == 1
+    assert main(["collect", "--n", "2", "--out", str(tmp_path / "f"), "--distractors", "3-1"]) == 2
     assert "or a range (low, high)" in capsys.readouterr().err
 
 

@@ -1,7 +1,7 @@
 """The course with the real nbgrader: ``generate_assignment`` accepts solutions/, ``autograde`` scores.
 
 A course directory in tmp holds one assignment per notebook, ``source/NN_name/NN_name.ipynb``: the
-instructor notebook with the nbgrader metadata :func:`labkit.coursekit.add_nbgrader_metadata`
+instructor notebook with the nbgrader metadata :func:`labkit.course.coursekit.add_nbgrader_metadata`
 writes (applied here in memory, so the test does not depend on the committed solutions being
 regenerated). Autograding executes notebooks, so only notebook 01 (about 20 s for three
 submissions) is autograded; 04-06 train models for minutes.

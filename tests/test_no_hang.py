@@ -78,7 +78,7 @@ def test_a_finished_collection_leaves_no_worker_running(tmp_path):
     import multiprocessing
     import threading
 
-    from labkit.demos import collect_demos
+    from labkit.dataset import collect_demos
 
     ds = collect_demos(tmp_path / "d", 2, workers=2, image_size=(16, 32))
     assert ds.attempts.tolist() == [0, 1] and ds.summary.worker_processes == 2 and ds.summary.worker_peak_rss_mib

@@ -8,8 +8,8 @@ import torch
 
 from labkit import catalog
 from labkit.embedding import ObjectEmbedding, aligned_input
-from labkit.policy import (CONFIGS, CheckpointError, Policy, bc_loss, denormalize_pos, get_config, load_policy,
-                           normalize_pos)
+from labkit.checkpoints import CheckpointError, load_policy, save_policy
+from labkit.policy import CONFIGS, Policy, bc_loss, denormalize_pos, get_config, normalize_pos
 from labkit.stacking import early_fusion, frame_indices, stack_frames, stack_observations
 
 
@@ -173,12 +173,12 @@ def test_checkpoint_round_trip_and_mismatch(tmp_path):
     policy = Policy.from_config("no_stacking", image_size=(16, 32))
     batch = _batch(policy.config)
     policy.eval()
-    path = policy.save(tmp_path / "p.pt")
+    path = save_policy(policy, tmp_path / "p.pt")
     loaded = load_policy(path)
     assert loaded.config == policy.config
     with torch.no_grad():
         assert torch.equal(loaded(batch)["pos"], policy(batch)["pos"])
-    half = load_policy(policy.save(tmp_path / "half.pt", half=True))
+    half = load_policy(save_policy(policy, tmp_path / "half.pt", half=True))
     with torch.no_grad():
         assert torch.allclose(half(batch)["pos"], policy(batch)["pos"], atol=5e-2)
     assert load_policy(path, config="no_stacking").config.name == "no_stacking"
@@ -209,7 +209,7 @@ def test_policy_acts_in_the_env(encoder):
 # ---------------------------------------------------------------- language keypoints (labkit's addition)
 
 def test_item_centroids_by_hand():
-    from labkit.policy import item_centroids
+    from labkit.keypoints import item_centroids
 
     masks = torch.zeros(1, 2, 3, 5, dtype=torch.uint8)  # 2 frames of 3x5; u spans -1..1 over 5 columns
     masks[0, 0, 0, 0] = 7  # top-left corner in frame 0
@@ -223,7 +223,7 @@ def test_item_centroids_by_hand():
 
 
 def test_language_keypoints_follow_the_scored_item():
-    from labkit.policy import LanguageKeypoints, LinearItemScores
+    from labkit.keypoints import LanguageKeypoints, LinearItemScores
 
     kp = LanguageKeypoints(LinearItemScores(language_dim=4, num_ids=10, queries=1))
     with torch.no_grad():
@@ -244,7 +244,7 @@ def test_language_keypoints_follow_the_scored_item():
 def test_name_scores_pick_the_named_items_before_any_training(encoder):
     """Untrained, the name scorer already ranks the instruction's object and container first."""
     from labkit.catalog import ITEMS, format_instruction, is_container, semantic_id
-    from labkit.policy import NameItemScores, item_names
+    from labkit.keypoints import NameItemScores, item_names
 
     scores = NameItemScores(encoder.encode(item_names()), queries=1)
     objects = [i for i in ITEMS if not is_container(i)]
@@ -267,7 +267,7 @@ def test_unknown_keypoint_scoring():
 def test_a_labkit_0_3_checkpoint_still_loads(tmp_path):
     """Checkpoints written before the scorers became modules (keypoints.query.*) still load."""
     old = Policy.from_config("ours", keypoint_scoring="linear", image_size=(16, 32), observation_size=(16, 32))
-    path = old.save(tmp_path / "old.pt")
+    path = save_policy(old, tmp_path / "old.pt")
     payload = torch.load(path, weights_only=True)
     payload["state_dict"] = {k.replace("keypoint_head.keypoints.scores.query", "keypoints.query")
                              .replace("keypoint_head.pos.", "keypoint_pos."): v  # labkit 0.3.0's names
@@ -280,7 +280,7 @@ def test_a_labkit_0_3_checkpoint_still_loads(tmp_path):
 def test_the_shipped_checkpoint_loads_bit_for_bit(tmp_path):
     """data/checkpoints/ours.pt loads with every tensor unchanged, and so does the same checkpoint written
     with labkit 0.4's names, from before KeypointHead (keypoints.*, keypoint_pos.*)."""
-    from labkit.policy import current_name
+    from labkit.checkpoints import current_name
 
     path = Path(__file__).resolve().parents[1] / "data" / "checkpoints" / "ours.pt"
     payload = torch.load(path, map_location="cpu", weights_only=True)
@@ -299,7 +299,8 @@ def test_the_shipped_checkpoint_loads_bit_for_bit(tmp_path):
 
 def test_keypoint_head_sizes():
     """The MLP's input and the keypoints' linear map, from the named sizes (2 views, K keypoints)."""
-    from labkit.policy import EE_STATE_SIZE, RESNET18_FEATURES, VIEWS, KeypointHead
+    from labkit.keypoints import KeypointHead
+    from labkit.policy import EE_STATE_SIZE, RESNET18_FEATURES, VIEWS
 
     policy = Policy.from_config("ours", image_size=(16, 32), observation_size=(16, 32))
     head = policy.keypoint_head
@@ -320,7 +321,7 @@ def test_keypoints_need_the_embedding():
 
 
 def test_keypoint_terms_pick_by_cup_state():
-    from labkit.policy import keypoint_terms
+    from labkit.keypoints import keypoint_terms
 
     points = torch.tensor([[0.5, -0.5]])
     empty = keypoint_terms(points, torch.tensor([[1.0, 0.0]]))

@@ -181,17 +181,15 @@ def test_the_time_limit_falls_back_where_there_is_no_sigalrm(monkeypatch, capsys
     """Windows: no SIGALRM (nor setitimer). A check then runs without a limit, and sets no handler."""
     from labkit.course import checks
     from labkit.course.checks import common
-    from labkit.evaluation import success_interval
-
-    no_alarm = types.SimpleNamespace(signal=signal.signal, SIGINT=signal.SIGINT, SIG_IGN=signal.SIG_IGN)
+    from labkit.stats import success_interval
 
     def untouchable(*args):
         raise AssertionError("the fallback must not set an alarm")
 
-    for name in ("setitimer", "getitimer"):
-        setattr(no_alarm, name, untouchable)
-    monkeypatch.setattr(common, "signal", no_alarm)
-    assert not hasattr(common.signal, "SIGALRM")
+    for name in ("setitimer", "getitimer"):  # the limit needs no alarm (labkit 0.7: a watched thread)
+        monkeypatch.setattr(signal, name, untouchable)
+    monkeypatch.delattr(signal, "SIGALRM", raising=False)
+    assert not hasattr(signal, "SIGALRM")
     checks.check_success_interval(success_interval)
     assert "cases pass" in capsys.readouterr().out
 

@@ -8,7 +8,8 @@ import pytest
 
 from labkit.__main__ import main
 from labkit.course.checks import HURRIED_MOVE_STEPS
-from labkit.demos import DemoDataset, SettingsMismatchError, collect
+from labkit.dataset import DemoDataset
+from labkit.demos import SettingsMismatchError, collect
 from labkit.shards import merge_shards
 
 N_DEMOS = 7

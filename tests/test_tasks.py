@@ -203,7 +203,8 @@ def test_an_items_train_scene_never_shows_a_held_out_item_and_a_test_split_asks_
 
 
 def test_collect_records_the_task_settings_and_resumes_only_with_them(tmp_path):
-    from labkit.demos import DemoDataset, SettingsMismatchError, collect
+    from labkit.dataset import DemoDataset
+    from labkit.demos import SettingsMismatchError, collect
 
     kwargs = dict(n_distractors=(0, 4), distractor_sampler="lookalike", wording="held-out", split="pairs-test",
                   image_size=(32, 64))
@@ -240,3 +241,58 @@ def test_evaluate_records_what_its_episodes_asked():
     assert _wording_of(out["rollouts"][0].instruction) in set(tasks.SEEN_WORDINGS)
     with pytest.raises(ValueError, match="episodes must be a positive integer"):
         evaluate(Still(), episodes=0)
+
+
+# ----------------------------------------------------------------------------- the Task
+
+
+def test_an_env_takes_a_task_or_its_settings_and_says_which_task_it_asks():
+    task = tasks.Task((2, 4), "mixed", "seen", "items-train")
+    by_task = PutInEnv(image_size=(32, 64), task=task)
+    by_settings = PutInEnv(n_distractors=[2, 4], distractor_sampler="mixed", wording="seen", split="items-train",
+                           image_size=(32, 64))
+    plain = PutInEnv(image_size=(32, 64))
+    assert by_task.task == by_settings.task == task and plain.task == tasks.Task()
+    assert (by_task.n_distractors, by_task.distractor_sampler, by_task.wording, by_task.split) == (
+        (2, 4), "mixed", "seen", "items-train")
+    for seed in range(6):
+        a, b = by_task.reset(seed=seed), by_settings.reset(seed=seed)
+        assert by_task.items == by_settings.items and a[1]["instruction"] == b[1]["instruction"]
+        assert a[0]["seg_top"].tobytes() == b[0]["seg_top"].tobytes()
+    for e in (by_task, by_settings, plain):
+        e.close()
+
+
+def test_a_task_and_its_settings_together_or_a_task_of_another_type_are_refused():
+    with pytest.raises(TypeError, match=r"give the task as task=Task\(...\) or as n_distractors, wording, not both"):
+        PutInEnv(task=tasks.Task(), n_distractors=1, wording="seen")
+    with pytest.raises(TypeError, match="task must be a labkit.tasks.Task, got dict"):
+        PutInEnv(task={"n_distractors": 2})
+    with pytest.raises(tasks.TaskError, match="integer from 0 to 4"):
+        PutInEnv(n_distractors=7)
+
+
+def test_a_task_normalises_what_a_json_file_or_numpy_gives_and_the_wording_check_answers():
+    assert tasks.Task([0, np.int64(4)], "mixed", "seen", "all").n_distractors == (0, 4)
+    assert tasks.Task(np.int64(2)).n_distractors == 2
+    with pytest.raises(ValueError, match="integer from 0 to 4"):
+        tasks.Task(5)
+    tasks.check_wording("move the {pick} to the {place}")
+    with pytest.raises(ValueError, match="wording must be one of"):
+        tasks.check_wording("move the {pick} to the {place[0]}")
+
+
+def test_a_task_describes_itself_in_one_line():
+    assert tasks.Task().describe() == "1 distractor (random), wording template, split all"
+    assert tasks.Task((0, 4), "mixed", "seen", "items-train").describe() == (
+        "0-4 distractors (mixed), wording seen, split items-train")
+    assert tasks.Task(3, wording="move the {pick} to the {place}").describe() == (
+        "3 distractors (random), wording 'move the {pick} to the {place}', split all")
+
+
+def test_one_lookalikes_in_labkit():
+    from labkit import failures
+
+    assert not hasattr(failures, "lookalikes")  # a scene's look-alikes are failures.scene_lookalikes
+    assert failures.scene_lookalikes(("red", "star"), [("red", "star"), ("blue", "star"), ("pink", "pan")]) == [
+        ("blue", "star")]

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from labkit.evaluation import Rollout, evaluate, summary_line
-from labkit.policy import CheckpointError, load_policy
+from labkit.evaluation import evaluate, summary_line
+from labkit.rollouts import Rollout
+from labkit.checkpoints import CheckpointError, load_policy
 from labkit.training import Recipe, train
 
 TINY = Recipe("tiny", epochs=3, image_size=(16, 32), eval_every=0, batch_size=4)
@@ -15,7 +16,7 @@ TINY = Recipe("tiny", epochs=3, image_size=(16, 32), eval_every=0, batch_size=4)
 
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory):
-    from labkit.demos import collect_demos
+    from labkit.dataset import collect_demos
 
     folder = tmp_path_factory.mktemp("demos")
     collect_demos(folder, 3, seed=0, workers=1, image_size=(32, 64))
@@ -122,3 +123,32 @@ def test_keypoints_learn_at_their_own_rate():
     assert len(fast_ids) + len(base["params"]) == len(list(ours.parameters()))
     (only,) = _parameter_groups(Policy(get_config("no_embedding", image_size=(16, 32))), recipe)
     assert len(only["params"]) == len(list(Policy(get_config("no_embedding", image_size=(16, 32))).parameters()))
+
+
+@pytest.mark.parametrize("kwargs, says", [
+    ({"epochs": 0}, "epochs must be a positive integer (at least 1), got 0"),
+    ({"epochs": 1.5}, "epochs must be a positive integer (at least 1), got 1.5"),
+    ({"eval_every": -1}, "eval_every (0: no rollouts) must be a non-negative integer (at least 0), got -1"),
+    ({"eval_episodes": 0}, "eval_episodes must be a positive integer (at least 1), got 0"),
+    ({"seed": -1}, "seed must be an integer from 0 to 2**64 - 1, got -1"),
+    ({"n_distractors": 9}, "validation rollouts: n_distractors must be an integer from 0 to 4"),
+    ({"n_distractors": (3, 1)}, "validation rollouts: n_distractors must be an integer from 0 to 4"),
+])
+def test_train_refuses_bad_settings_before_any_epoch(demos, tmp_path, monkeypatch, kwargs, says):
+    """A setting train cannot run with is refused before the first epoch (no longer after it), nothing written."""
+    import re
+
+    import labkit.training as training
+
+    monkeypatch.setattr(training, "_train_epoch", lambda *a, **k: pytest.fail("an epoch started"))
+    with pytest.raises(ValueError, match=re.escape(says)):
+        train("no_stacking", demos, recipe=TINY, out=tmp_path / "run", **{"eval_every": 1, **kwargs})
+    assert not (tmp_path / "run").exists()
+
+
+def test_train_refuses_to_resume_a_broken_run(demos, tmp_path):
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "last.pt").write_bytes(b"cut short")
+    with pytest.raises(CheckpointError, match="not a readable labkit checkpoint"):
+        train("no_stacking", demos, recipe=TINY, out=tmp_path / "run")
+    assert (tmp_path / "run" / "last.pt").read_bytes() == b"cut short"

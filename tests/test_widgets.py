@@ -15,6 +15,7 @@ from PIL import Image
 
 import labkit
 from labkit import viz
+from labkit.tasks import Task
 from labkit.widgets import DEFAULT_INSTRUCTION, InstructionPanel, RolloutReplay, save_animation
 
 #: Small renders and one distractor keep each oracle episode near a tenth of a second.
@@ -115,6 +116,7 @@ def test_distractors_and_seed_set_the_scene(panel):
     panel.seed.value = 7
     rollout = panel.run()
     assert len(panel.env.items) == 2 + 3 and rollout.seed == 7
+    assert panel.env.task == panel.task == Task(3)  # the box's count, made a Task once
     other = InstructionPanel(image_size=SMALL_IMAGES, n_distractors=3, seed=7)
     again = other.run()
     other.close()
@@ -174,6 +176,8 @@ def test_bad_panel_arguments_say_what_is_valid(tmp_path):
         InstructionPanel(instruction="hello")
     with pytest.raises(ValueError, match="n_distractors must be an integer from 0 to 4"):
         InstructionPanel(n_distractors=9)
+    with pytest.raises(ValueError, match="n_distractors must be an integer from 0 to 4 .a panel's box holds one count"):
+        InstructionPanel(n_distractors=(0, 4))  # a Task takes a range; the panel's box does not
     with pytest.raises(ValueError, match="seed must be an integer from 0"):
         InstructionPanel(seed=-1)
 

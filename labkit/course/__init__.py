@@ -3,15 +3,17 @@
 The lab's stages are the modules of :mod:`labkit` (``labkit/env.py`` … ``labkit/experiment.py``);
 this package holds what only the course uses:
 
-- :mod:`labkit.course.coursekit`: student notebooks made from the instructor's ``solutions/``,
-  executed the same way every time, nbgrader's metadata and configuration, and
-  :func:`~labkit.course.coursekit.exercise` (``python -m labkit notebooks``).
-- :mod:`labkit.course.cache`: the notebooks' shared work (demonstrations, small trained
-  policies) cached by content under ``data/cache/``.
 - :mod:`labkit.course.checks`: the exercises' checks, one module per notebook, named after the
-  stage it checks (``checks/env.py`` for notebook 01 … ``checks/experiment.py`` for 07).
+  stage it checks (``checks/env.py`` for notebook 01 … ``checks/generalization.py`` for 08), and
+  :func:`~labkit.course.checks.exercise`, the wrapper a notebook runs an answer through. A
+  notebook needs nothing else from the course kit: ``from labkit.course import checks``.
+- :mod:`labkit.course.cache`: the notebooks' shared work (demonstrations, small trained
+  policies) cached by content under ``data/cache/`` (notebooks 04–08 import it too).
+- :mod:`labkit.course.coursekit`: student notebooks made from the instructor's ``solutions/``,
+  executed the same way every time, nbgrader's metadata and configuration (``python -m labkit
+  notebooks``); it pulls nbformat in, which no notebook needs.
 
-The old names ``labkit.coursekit``, ``labkit.cache`` and ``labkit.checks`` are the same modules
-(``labkit/coursekit.py`` etc. are one-line aliases), so notebooks and course configurations
-written for labkit 0.4.0 keep working.
+The old names ``labkit.coursekit``, ``labkit.cache`` and ``labkit.checks`` are deprecated aliases of
+these modules (the same module objects; importing one warns) and go in labkit 0.8, as does
+``labkit.course.coursekit.exercise`` (now ``labkit.course.checks.exercise``).
 """

@@ -24,6 +24,10 @@ import os
 from pathlib import Path
 from typing import Any
 
+import labkit
+from labkit.progress import note
+from labkit.tasks import DEFAULT_DISTRACTORS, Task
+
 #: Demonstrations the notebooks of stages 4–6 train on (about 20 s to collect with 2 workers).
 NOTEBOOK_DEMOS = 300
 #: Image size (H, W) the notebooks' demonstrations are rendered at; the network sees half of it.
@@ -40,8 +44,6 @@ HASH_CHARS = 12
 
 def data_dir() -> Path:
     """The repository's ``data/`` folder, wherever the caller's working directory is."""
-    import labkit
-
     return Path(labkit.__file__).resolve().parents[1] / "data"
 
 
@@ -58,8 +60,6 @@ def cache_dir() -> Path:
 
 def settings_hash(settings: dict[str, Any]) -> str:
     """A short hash of ``settings`` (JSON, sorted keys) and the labkit version."""
-    import labkit
-
     text = json.dumps({"settings": settings, "labkit_version": labkit.__version__}, sort_keys=True, default=str)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:HASH_CHARS]
 
@@ -78,24 +78,25 @@ def shown(path: Path) -> Path:
 
 
 def cached_demos(n: int = NOTEBOOK_DEMOS, seed: int = 0, image_size: tuple[int, int] = NOTEBOOK_OBSERVATION_SIZE,
-                 n_distractors: int = 1, workers: int = NOTEBOOK_WORKERS):
+                 n_distractors: int | tuple[int, int] = DEFAULT_DISTRACTORS, workers: int = NOTEBOOK_WORKERS):
     """The first ``n`` successful oracle demonstrations for these settings, collected once.
 
     Returns a :class:`labkit.DemoDataset` of ``data/cache/demos-<hash>/``; a second call (or
     another notebook) with the same settings only reads the files.
     """
-    from labkit.demos import collect_demos, collection_settings
+    from labkit.dataset import collect_demos  # demos (torch) only when a notebook asks for them
+    from labkit.demos import collection_settings
 
+    task = Task(n_distractors=n_distractors)
     # everything a collection depends on, the oracle's waypoint settings included
-    settings = {"n": int(n), **collection_settings(seed, n_distractors, {"image_size": tuple(image_size)})}
+    settings = {"n": int(n), **collection_settings(seed, task, {"image_size": tuple(image_size)})}
     folder = cache_folder("demos", settings)
-    return collect_demos(shown(folder), n, seed=seed, workers=workers, n_distractors=n_distractors,
-                         image_size=tuple(image_size))
+    return collect_demos(shown(folder), n, seed=seed, workers=workers, task=task, image_size=tuple(image_size))
 
 
 def cached_train(config, demos, recipe="notebook", epochs: int | None = None, seed: int = 0,
                  eval_every: int | None = None, eval_episodes: int = NOTEBOOK_EVAL_EPISODES,
-                 n_distractors: int = 1, device="auto"):
+                 n_distractors: int = DEFAULT_DISTRACTORS, device="auto"):
     """:func:`labkit.training.train` into ``data/cache/train-<hash>/``: trained once, then loaded.
 
     ``config``: a name of :data:`labkit.policy.CONFIGS` or a ``PolicyConfig``; ``demos``: a
@@ -104,8 +105,8 @@ def cached_train(config, demos, recipe="notebook", epochs: int | None = None, se
     (``$LABKIT_PRECISION`` or the device's: an fp32 and a bf16 run are different runs); not the
     device itself, so a run trained on a GPU loads on a CPU. Returns the ``TrainResult``.
     """
+    # torch only when a notebook trains: notebooks 01-03 import this module without it
     from labkit.policy import PolicyConfig, get_config
-    from labkit.progress import note
     from labkit.devices import resolve_device
     from labkit.training import precision_name, resolve_schedule, train
 

@@ -12,8 +12,8 @@ too). :func:`execute_notebook` records outputs that way.
 
 An unanswered exercise raises ``NotImplementedError`` with a hint: its check cell (a
 ``labkit.course.checks`` call, tagged :data:`RAISES_TAG`) shows it, and the notebook goes on. A notebook
-calls exercise functions through :func:`exercise`, so the rest of it still runs on labkit's
-reference implementation.
+calls exercise functions through ``checks.exercise`` (:func:`labkit.course.checks.exercise`), so the
+rest of it still runs on labkit's reference implementation.
 
 For nbgrader (``generate_assignment``, ``autograde``), :func:`write_student_notebooks` also writes
 nbgrader's cell metadata into ``solutions/`` (:func:`add_nbgrader_metadata`: roles follow from the
@@ -25,7 +25,6 @@ Command line: ``python -m labkit notebooks [--execute] [--only 01]``.
 
 from __future__ import annotations
 
-import argparse
 import copy
 import functools
 import json
@@ -40,6 +39,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import nbformat
 from nbformat import NotebookNode
 
+from labkit.argcheck import Parser, check_paths, cli_int, existing_folder, output_folder, refuse
 from labkit.atomic import write_text
 
 if TYPE_CHECKING:
@@ -59,11 +59,12 @@ __all__ = [
     "configure_nbgrader",
     "student_notebook",
     "write_student_notebooks",
+    "StudentCopyError",
+    "not_a_student_copy",
     "apply_notebook_env",
     "notebook_env",
     "execute_notebook",
     "sync_check",
-    "exercise",
     "main",
 ]
 
@@ -231,7 +232,7 @@ AUTOGRADE_CELL_TIMEOUT_S = 600
 
 _FIRST_DEF = re.compile(r"^def\s+(\w+)", re.MULTILINE)
 _CHECK_CALL = re.compile(r"checks\.check_\w+\(\s*(\w+)")
-_EXERCISE_CALL = re.compile(r"coursekit\.exercise\(\s*(\w+)")
+_EXERCISE_CALL = re.compile(r"(?:checks|coursekit)\.exercise\(\s*(\w+)")  # coursekit.: notebooks of labkit <= 0.6
 
 
 def _has_marker(source: str, marker: str) -> bool:
@@ -247,7 +248,7 @@ def nbgrader_cell_metadata(nb: NotebookNode) -> list[dict[str, Any] | None]:
     computed here and never typed by hand. A code cell with a solution region is an answer cell
     (grade_id: the first function it defines), one that calls ``labkit.course.checks`` or holds hidden
     tests is an autograded test (``test_<function>``: the checked function, else the answer
-    before it), and one that calls :func:`exercise` is read-only (``use_<function>``), so that
+    before it), and one that calls ``checks.exercise`` is read-only (``use_<function>``), so that
     autograding restores it and the rest of the notebook runs on what the check judged.
 
     Raises:
@@ -380,6 +381,39 @@ def _write_atomic(nb: NotebookNode, path: Path) -> None:
     write_text(path, text if text.endswith("\n") else text + "\n")
 
 
+class StudentCopyError(ValueError):
+    """A student copy would replace its own instructor notebook, or a notebook that is no student copy."""
+
+
+#: The marker lines of an instructor notebook; a student copy has none (:func:`student_notebook` strips them).
+SOLUTION_MARKERS = (BEGIN_SOLUTION, END_SOLUTION, BEGIN_HIDDEN, END_HIDDEN)
+
+
+def not_a_student_copy(target: Path, source: Path) -> str:
+    """Why writing ``source``'s student copy at ``target`` would destroy something; "" if it would not.
+
+    A generated student copy is what :func:`student_notebook` makes: a notebook with no
+    :data:`SOLUTION_MARKERS` line in any code cell (outputs or not). Nothing there, or such a copy,
+    may be replaced; the instructor notebook itself (the same file, e.g. through a link), another
+    instructor notebook, a folder or a file that is no notebook may not.
+    """
+    if not target.exists():
+        return ""  # nothing there (or a dangling link, which the atomic write replaces)
+    if target.is_dir():
+        return f"{target} is a folder"
+    if os.path.samefile(source, target):
+        return f"{target} is the instructor notebook {source} itself"
+    try:
+        nb = nbformat.read(target, as_version=4)
+    except Exception as error:  # not JSON, not a notebook, …
+        return f"{target} is not a notebook ({type(error).__name__})"
+    for index, cell in enumerate(nb.cells):
+        markers = [m for m in SOLUTION_MARKERS if cell.cell_type == "code" and _has_marker(cell.source, m)]
+        if markers:
+            return f"{target} is an instructor notebook, not a student copy (code cell {index} has {markers[0]!r})"
+    return ""
+
+
 def write_student_notebooks(
     solutions_dir: str | Path = "solutions",
     notebooks_dir: str | Path = "notebooks",
@@ -392,21 +426,37 @@ def write_student_notebooks(
     generate_assignment`` accepts it. The student copies have no outputs: run
     :func:`execute_notebook` on them afterwards. ``only`` restricts the work to notebooks whose
     name starts with it (e.g. ``"01"``).
+
+    Every notebook is checked before any is written: bad solution markers (ValueError) and a
+    target that is not a student copy (:class:`StudentCopyError`, :func:`not_a_student_copy`;
+    ``notebooks_dir`` the solutions folder itself, too) leave every file as it was.
     """
     solutions, notebooks = Path(solutions_dir), Path(notebooks_dir)
     if not solutions.is_dir():
         raise FileNotFoundError(f"no solutions folder at {solutions}")
-    notebooks.mkdir(parents=True, exist_ok=True)
-    written = []
+    output_folder(notebooks, "notebooks_dir")
+    if notebooks.resolve() == solutions.resolve():
+        raise StudentCopyError(f"the notebooks folder {notebooks} is the solutions folder {solutions}: the student "
+                               "copies would replace the instructor notebooks; give another folder")
+    planned = []
     for source in _notebooks_in(solutions, only):
         nb = nbformat.read(source, as_version=4)
         try:
-            if add_nbgrader_metadata(nb):
-                _write_atomic(nb, source)
+            changed = add_nbgrader_metadata(nb)
             student = student_notebook(nb)
         except ValueError as error:
             raise ValueError(f"{source}: {error}") from None
         target = notebooks / source.name
+        problem = not_a_student_copy(target, source)
+        if problem:
+            raise StudentCopyError(f"{problem}: refusing to write the student copy of {source} over it; "
+                                   "give a folder of student copies, or a new one")
+        planned.append((source, nb if changed else None, target, student))
+    notebooks.mkdir(parents=True, exist_ok=True)
+    written = []
+    for source, instructor, target, student in planned:
+        if instructor is not None:
+            _write_atomic(instructor, source)
         _write_atomic(student, target)
         written.append(target)
     return written
@@ -543,34 +593,21 @@ def _grading_metadata(cell: NotebookNode) -> dict[str, Any]:
     return {key: cell.metadata[key] for key in GRADING_KEYS if key in cell.metadata}
 
 
-# --------------------------------------------------------------------------- runtime helper
-
-R = TypeVar("R")
+# --------------------------------------------------------------------------- moved: exercise
 
 
-def exercise(student_fn: Callable[..., R], reference_fn: Callable[..., R]) -> Callable[..., R]:
-    """Wrap a student's exercise function so the notebook runs whether or not it is answered.
+def __getattr__(name: str) -> Any:
+    """``coursekit.exercise``, deprecated: it is :func:`labkit.course.checks.exercise` (labkit 0.8 drops this name)."""
+    if name == "exercise":
+        import warnings
 
-    The first call tries ``student_fn``. If it raises ``NotImplementedError``, one line is printed
-    (it names neither the hint, which the check cell already showed, nor the reference function,
-    whose source would give the answer away), and ``reference_fn`` answers this call and every
-    later one. Otherwise ``student_fn`` is used.
-    Any other exception from ``student_fn`` propagates: a wrong answer should be seen.
-    """
-    use_reference = False
+        # the checks load only when the old name is used: making notebooks needs none of them
+        from labkit.course.checks import exercise
 
-    @functools.wraps(student_fn)
-    def call(*args: Any, **kwargs: Any) -> R:
-        nonlocal use_reference
-        if not use_reference:
-            try:
-                return student_fn(*args, **kwargs)
-            except NotImplementedError as error:
-                use_reference = True
-                print("Exercise not answered yet: the cells below use labkit's own version until you answer it.")
-        return reference_fn(*args, **kwargs)
-
-    return call
+        warnings.warn("labkit.course.coursekit.exercise is deprecated and will be removed in labkit 0.8: use "
+                      "labkit.course.checks.exercise (checks.exercise in a notebook)", DeprecationWarning, stacklevel=2)
+        return exercise
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 # --------------------------------------------------------------------------- command line
@@ -578,7 +615,7 @@ def exercise(student_fn: Callable[..., R], reference_fn: Callable[..., R]) -> Ca
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m labkit notebooks``: write the student notebooks, optionally execute all."""
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="python -m labkit notebooks",
         description="Generate notebooks/ from solutions/ (solutions stripped) and, with "
         "--execute, run the solutions and then the student notebooks to store their outputs.",
@@ -588,10 +625,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", metavar="NN",
                         help="only notebooks whose name starts with this, e.g. 01")
     parser.add_argument("--solutions", default="solutions", help="default: %(default)s")
-    parser.add_argument("--notebooks", default="notebooks", help="default: %(default)s")
-    parser.add_argument("--timeout", type=int, default=600, metavar="S",
+    parser.add_argument("--notebooks", default="notebooks",
+                        help="a folder of student copies, never the solutions (default: %(default)s)")
+    parser.add_argument("--timeout", type=cli_int(1), default=600, metavar="S",
                         help="per-cell timeout in seconds (default: %(default)s)")
     args = parser.parse_args(argv)
+    check_paths(parser, args, solutions=existing_folder, notebooks=output_folder)
 
     try:
         written = write_student_notebooks(args.solutions, args.notebooks, only=args.only)
@@ -607,6 +646,8 @@ def main(argv: list[str] | None = None) -> int:
                 start = time.monotonic()
                 execute_notebook(path, timeout_s=args.timeout)
                 print(f"executed {path} in {time.monotonic() - start:.0f} s")
+    except StudentCopyError as error:  # a setting that would destroy an instructor's notebook: nothing written
+        return refuse(error)
     except (ValueError, FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1

@@ -11,15 +11,24 @@ it passed.
 An unanswered exercise raises ``NotImplementedError``; a check lets it through, so the notebook's
 check cell shows the exercise's hint (the cell is tagged ``raises-exception``, so the notebook runs
 on). Every check runs in milliseconds, except :func:`check_algorithm_1`, which rolls out a few
-small real episodes (about a second).
+small real episodes (about a second). Whatever else an answer does (loop forever, return the wrong
+kind of value, change its inputs, print a flood), the check ends with :class:`CheckFailed`
+feedback: the student's function runs under a time limit nothing in it can swallow
+(``guard.py``), and what it returns is checked for its kind before its value (``kinds.py``).
+
+After its check, a notebook wraps the answer, ``release_rule = checks.exercise(my_release_rule,
+lkenv.release_rule)``: :func:`exercise` uses labkit's version while the exercise is unanswered
+(``fallback.py``). So a notebook needs only ``from labkit.course import checks``.
 
 One module per notebook, named after the stage it checks: notebook 01's checks are in
 ``labkit/course/checks/env.py``, notebook 04's in ``labkit/course/checks/embedding.py``, notebook 08's in ``generalization.py``; what they share (the
-error, tolerances, wording) is in ``labkit/course/checks/common.py``. Every check is imported here, so
-``labkit.course.checks.check_...`` is the name a notebook uses (``labkit.checks.check_...``, its alias, too).
+error, tolerances, wording, the time limit) is in ``labkit/course/checks/common.py``. Every check is imported
+here, so ``labkit.course.checks.check_...`` is the name a notebook uses (``labkit.checks``, its alias,
+is deprecated and goes in labkit 0.8).
 """
 
 from labkit.course.checks.common import CheckFailed
+from labkit.course.checks.fallback import exercise
 from labkit.course.checks.env import check_release_rule, check_to_container_frame, check_rests_inside
 from labkit.course.checks.oracle import check_waypoint, check_yaw_quat
 from labkit.course.checks.demos import HURRIED_MOVE_STEPS, check_algorithm_1, check_failure_filter
@@ -31,6 +40,7 @@ from labkit.course.checks.generalization import check_lookalikes, check_wording_
 
 __all__ = [
     "CheckFailed",
+    "exercise",  # the notebooks' wrapper of an answer: labkit's version until it is answered
     "HURRIED_MOVE_STEPS",  # notebook 03 shows the failure filter on an arm this hurried
     "check_release_rule",
     "check_to_container_frame",

@@ -12,7 +12,10 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from labkit.course.checks.common import CheckFailed, call_answer, passed, time_limit
+from labkit.course.checks.common import CheckFailed, call_answer, error_text, passed, shown, time_limit
+from labkit.env import PutInEnv
+from labkit.episodes import episode_seed, failure_reason
+from labkit.oracle import run_episode
 
 __all__ = ["HURRIED_MOVE_STEPS", "check_failure_filter", "check_algorithm_1"]
 
@@ -33,8 +36,6 @@ def check_failure_filter(fn: Callable[[list[dict], list[dict]], str | None]) -> 
 
     The reference is :func:`labkit.episodes.failure_reason`.
     """
-    from labkit.episodes import failure_reason
-
     cases = [
         ("a clean success: four actions, the last observation passes f_eval",
          _episode([False, False, False, False, True]), "keep"),
@@ -49,13 +50,13 @@ def check_failure_filter(fn: Callable[[list[dict], list[dict]], str | None]) -> 
          "Algorithm 1 keeps only whole demonstrations of the oracle's four actions"),
     ]
     for situation, (actions, infos), why in cases:
+        want = failure_reason(actions, infos)  # before the answer sees them
         got = call_answer("your failure filter", fn, actions, infos, on=f"for {situation}")
-        want = failure_reason(actions, infos)
         if got is not None and not (isinstance(got, str) and got):
-            raise CheckFailed(f"your failure filter returned {got!r} for {situation}; return None to keep "
+            raise CheckFailed(f"your failure filter returned {shown(got)} for {situation}; return None to keep "
                               "an episode, or a short reason (a non-empty string) to drop it")
         if (got is None) != (want is None):
-            verdict = "kept" if got is None else f"dropped ({got!r})"
+            verdict = "kept" if got is None else f"dropped ({shown(got)})"
             raise CheckFailed(f"your failure filter {verdict} {situation}; "
                               + ("keep it: it is a successful demonstration." if want is None else f"{why}."))
     return passed("failure filter", len(cases))
@@ -66,79 +67,105 @@ def check_failure_filter(fn: Callable[[list[dict], list[dict]], str | None]) -> 
 HURRIED_MOVE_STEPS = 90
 #: The smallest image the env renders; the check only compares the episodes.
 CHECK_IMAGE_SIZE = (16, 32)
-#: Seconds check_algorithm_1 may run: it rolls out a few small real episodes (about a second; slow laptops more).
+#: Seconds check_algorithm_1's calls of the answer may take: it rolls out a few small real episodes
+#: (about a second; slow laptops more). Read when the check runs (see ``time_limit``).
 ALGORITHM_1_TIME_LIMIT_S = 120.0
+#: (n, seed) of the two scenarios, each with failed attempts on the hurried arm.
+ALGORITHM_1_SCENARIOS = ((3, 0), (2, 3))
 
 
-@time_limit(ALGORITHM_1_TIME_LIMIT_S)
+@time_limit("ALGORITHM_1_TIME_LIMIT_S")
 def check_algorithm_1(fn: Callable[..., tuple[list, list]]) -> None:
     """Check ``fn(env, n, seed) -> (kept, failed)`` against labkit's Algorithm 1 on a hurried arm.
 
     The arm gets :data:`HURRIED_MOVE_STEPS` physics steps per move, so some attempts fail and the
-    answer must drop them. The reference is :func:`labkit.demos.algorithm_1`.
+    answer must drop them. The reference is :func:`labkit.demos.algorithm_1`, run for both
+    scenarios before the answer gets the env, so nothing the answer does to it changes them.
     """
-    from labkit.env import PutInEnv
+    from labkit.demos import algorithm_1  # the collection module loads when this check runs: the checks stay light
 
     env = PutInEnv(image_size=CHECK_IMAGE_SIZE, move_step_budget=HURRIED_MOVE_STEPS)
     try:
-        for n, seed in ((3, 0), (2, 3)):
-            _check_algorithm_1_case(fn, env, n, seed)
+        references = [(n, seed, *algorithm_1(env, n, seed=seed)) for n, seed in ALGORITHM_1_SCENARIOS]
+        for n, seed, want_kept, want_failed in references:
+            _check_algorithm_1_case(fn, env, n, seed, want_kept, want_failed)
     finally:
         env.close()
-    return passed("algorithm_1", 2)
+    return passed("algorithm_1", len(ALGORITHM_1_SCENARIOS))
 
 
-def _check_algorithm_1_case(fn: Callable[..., tuple[list, list]], env, n: int, seed: int) -> None:
+def _check_algorithm_1_case(fn: Callable[..., tuple[list, list]], env, n: int, seed: int, want_kept: list,
+                            want_failed: list[int]) -> None:
     """One scenario of :func:`check_algorithm_1`: ``n`` demonstrations from ``seed``, some attempts failing."""
-    from labkit.demos import algorithm_1
-
-    want_kept, want_failed = algorithm_1(env, n, seed=seed)
     if not want_failed:
         raise RuntimeError("check_algorithm_1's scenario has no failed attempt any more: "
                            "labkit changed; pick HURRIED_MOVE_STEPS or the seeds again")
     on = (f"n={n}, seed={seed}, with an arm given {HURRIED_MOVE_STEPS} physics steps per move "
           f"(attempts {want_failed} fail)")
     kept, attempts, failed = _algorithm_1_answer(call_answer("algorithm_1", fn, env, n, seed=seed, on=f"for {on}"), on)
+    if len(attempts) > n:  # never right, and each unknown attempt would cost an episode to compare
+        raise CheckFailed(f"algorithm_1 kept {len(attempts)} trajectories for {on}; it runs until "
+                          "it has n successful ones")
     _check_kept_episodes(env, kept, {k: (o, a) for k, o, a in want_kept}, seed, on)
     _check_kept_attempts(attempts, failed, [k for k, _, _ in want_kept], want_failed, n, on)
 
 
 def _algorithm_1_answer(result: object, on: str) -> tuple[list, list[int], list[int]]:
     """``(kept, kept attempt indices, failed attempt indices)`` of an answer; feedback if it is not that shape."""
-    try:
-        kept, failed = result
-        attempts = [int(k[0]) for k in kept]
-        failed = [int(k) for k in failed]
-    except (TypeError, ValueError, IndexError):
-        raise CheckFailed(f"algorithm_1 returned {type(result).__name__} for {on}; return (kept, failed): "
-                          "kept a list of (attempt, observations, actions), failed a list of attempt "
-                          "indices") from None
-    return kept, attempts, failed
+    expected = ("return (kept, failed): kept a list of (attempt, observations, actions), failed a list of attempt "
+                "indices")
+    if not (isinstance(result, (tuple, list)) and len(result) == 2):
+        raise CheckFailed(f"algorithm_1 returned {type(result).__name__} for {on}; {expected}")
+    kept, failed = result
+    if not (isinstance(kept, (list, tuple)) and isinstance(failed, (list, tuple))):
+        raise CheckFailed(f"algorithm_1 returned kept as {type(kept).__name__} and failed as "
+                          f"{type(failed).__name__} for {on}; {expected} (lists: a generator can be read only once)")
+    for entry in kept:
+        if not (isinstance(entry, (tuple, list)) and len(entry) == 3):
+            raise CheckFailed(f"algorithm_1 kept {type(entry).__name__} entries for {on}; each is "
+                              "(attempt, observations, actions)")
+        _, observations, actions = entry
+        if not (isinstance(observations, (list, tuple)) and all(isinstance(o, dict) for o in observations)
+                and isinstance(actions, (list, tuple)) and all(isinstance(a, dict) for a in actions)):
+            raise CheckFailed(f"algorithm_1 kept attempt {shown(entry[0])} for {on} with observations "
+                              f"{type(observations).__name__} and actions {type(actions).__name__}; keep the lists "
+                              "of observation and action dicts that oracle.run_episode returns")
+    return kept, [_attempt_index(entry[0], on) for entry in kept], [_attempt_index(k, on) for k in failed]
+
+
+def _attempt_index(k: object, on: str) -> int:
+    """An attempt's index as the answer gave it: a whole number 0, 1, 2, …; feedback otherwise."""
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
+        raise CheckFailed(f"algorithm_1 gave the attempt index {shown(k)} for {on}; attempts are numbered "
+                          "k = 0, 1, 2, …")
+    return int(k)
 
 
 def _check_kept_episodes(env, kept: list, reference: dict, seed: int, on: str) -> None:
     """Every kept entry is the oracle's episode of its attempt (``reference``: attempt → (observations, actions))."""
-    from labkit.demos import episode_seed
-    from labkit.oracle import run_episode
-
     for entry in kept:
-        try:
-            k, observations, actions = entry
-        except (TypeError, ValueError):
-            raise CheckFailed(f"algorithm_1 kept {type(entry).__name__} entries for {on}; each is "
-                              "(attempt, observations, actions)") from None
-        k = int(k)
+        k, observations, actions = int(entry[0]), entry[1], entry[2]
         if k not in reference:
-            want_obs, want_actions, _ = run_episode(env, seed=episode_seed(seed, k))
+            try:
+                want_obs, want_actions, _ = run_episode(env, seed=episode_seed(seed, k))
+            except Exception as error:  # noqa: BLE001 - the env the answer had: closed or broken by it
+                raise CheckFailed(f"algorithm_1 kept attempt {k} for {on}, and the env it was lent no longer "
+                                  f"runs an episode ({type(error).__name__}: {error_text(error)}); leave the env "
+                                  "open and as it was") from error
             reference[k] = (want_obs, want_actions)
         want_obs, want_actions = reference[k]
         same = (len(actions) == len(want_actions) and len(observations) == len(want_obs)
-                and all(np.array_equal(a["pos"], b["pos"]) for a, b in zip(actions, want_actions))
-                and all(np.array_equal(o["rgb_top"], b["rgb_top"]) for o, b in zip(observations, want_obs)))
+                and all(_same_array(a.get("pos"), b["pos"]) for a, b in zip(actions, want_actions))
+                and all(_same_array(o.get("rgb_top"), b["rgb_top"]) for o, b in zip(observations, want_obs)))
         if not same:
             raise CheckFailed(f"attempt {k} kept by algorithm_1 for {on} is not the oracle's episode of "
                               "that attempt: roll attempt k out with oracle.run_episode(env, "
                               "seed=demos.episode_seed(seed, k)) and keep its observations and actions")
+
+
+def _same_array(got: object, want: np.ndarray) -> bool:
+    """``got`` holds ``want``'s numbers (False for anything that is not an array of them)."""
+    return isinstance(got, np.ndarray) and got.shape == want.shape and bool(np.array_equal(got, want))
 
 
 def _check_kept_attempts(attempts: list[int], failed: list[int], want_attempts: list[int], want_failed: list[int],

@@ -12,7 +12,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from labkit.course.checks.common import CheckFailed, TENSOR_ATOL, call_answer, passed, fmt, time_limit
+from labkit.course.checks.common import CheckFailed, TENSOR_ATOL, answer_values, call_answer, passed, fmt, time_limit
+from labkit.course.checks.kinds import WrongKind, not_finite, numbers
+from labkit.env import WORKSPACE_M
 
 __all__ = ["check_aligned_input", "check_normalize_pos", "check_bc_loss"]
 
@@ -23,6 +25,7 @@ def check_aligned_input(fn: Callable[..., Any]) -> None:
 
     The reference is :func:`labkit.embedding.aligned_input`.
     """
+    # torch when a check runs: the checks of notebooks 01-03 import without it
     import torch
 
     from labkit.embedding import ObjectEmbedding, aligned_input
@@ -56,11 +59,13 @@ def check_aligned_input(fn: Callable[..., Any]) -> None:
                 raise CheckFailed(f"aligned_input returned shape {tuple(got.shape)} for {name} of shape "
                                   f"{tuple(rgb.shape)}; F is {expected}: every leading axis kept, the channels "
                                   "moved in front of H and W")
-            if torch.allclose(got.float(), want, atol=TENSOR_ATOL):
+            values = answer_values("aligned_input", got, f"for {name}",
+                             "F holds the RGB numbers scaled to [0, 1], then the table's vectors")
+            if torch.allclose(values, want, atol=TENSOR_ATOL):
                 cases += 1
                 continue
-            image, want_image = got[..., :3, :, :].float(), want[..., :3, :, :]
-            if with_table and torch.allclose(got[..., -3:, :, :].float(), want_image, atol=TENSOR_ATOL):
+            image, want_image = values[..., :3, :, :], want[..., :3, :, :]
+            if with_table and torch.allclose(values[..., -3:, :, :], want_image, atol=TENSOR_ATOL):
                 mistake = "the embedding channels come first; F = [I; M'] puts the 3 RGB channels first"
             elif torch.allclose(image, want_image * 255.0, atol=1e-3):
                 mistake = f"its RGB channels go up to {float(image.max()):.0f}: scale the uint8 image to [0, 1]"
@@ -79,9 +84,9 @@ def check_normalize_pos(fn: Callable[[Any], Any]) -> None:
 
     The reference is :func:`labkit.policy.normalize_pos`.
     """
+    # torch when a check runs: the checks of notebooks 01-03 import without it
     import torch
 
-    from labkit.env import WORKSPACE_M
     from labkit.policy import normalize_pos
 
     low, high = WORKSPACE_M[:, 0], WORKSPACE_M[:, 1]
@@ -102,9 +107,13 @@ def check_normalize_pos(fn: Callable[[Any], Any]) -> None:
             shape = tuple(got.shape) if isinstance(got, torch.Tensor) else type(got).__name__
             raise CheckFailed(f"normalize_pos returned {shape} for {on}; return a tensor of the input's "
                               "shape, one number per coordinate")
-        if torch.allclose(got.float(), want, atol=TENSOR_ATOL):
+        if not got.dtype.is_floating_point:
+            raise CheckFailed(f"normalize_pos returned dtype {got.dtype} for {on}; workspace units are fractions "
+                              "between -1 and 1: keep the dtype of pos_m")
+        got = answer_values("normalize_pos", got, f"for {on}", "one number in [-1, 1] per coordinate")
+        if torch.allclose(got, want, atol=TENSOR_ATOL):
             continue
-        if torch.allclose(got.float(), (want + 1) / 2, atol=TENSOR_ATOL):
+        if torch.allclose(got, (want + 1) / 2, atol=TENSOR_ATOL):
             mistake = "it maps the workspace onto [0, 1]; the units run from -1 to 1"
         else:
             mistake = (f"each axis's low end {fmt(low)} m must map to -1 and its high end {fmt(high)} m "
@@ -125,7 +134,7 @@ def check_bc_loss(fn: Callable[..., Any]) -> None:
 
     The reference is :func:`labkit.policy.bc_loss`.
     """
-    from labkit.policy import bc_loss
+    from labkit.policy import bc_loss  # torch when the check runs: the checks of notebooks 01-03 import without it
 
     cases = _bc_loss_cases()
     for situation, p, t, weights in cases:
@@ -135,7 +144,7 @@ def check_bc_loss(fn: Callable[..., Any]) -> None:
         total, got_terms = _bc_loss_answer(result, situation)
         for key, got in got_terms.items():
             _check_bc_loss_term(key, got, want_terms[key], t, situation)
-        _check_bc_loss_total(total, want_total, situation)
+        _check_bc_loss_total(total, want_total, p, situation)
     return passed("bc_loss", len(cases))
 
 
@@ -145,7 +154,7 @@ BC_LOSS_BATCH = 5
 
 def _bc_loss_cases() -> list[tuple[str, dict, dict, tuple[float, float, float]]]:
     """``(situation, prediction, target, weights)`` of each case: seeded random tensors of a batch of 5."""
-    import torch
+    import torch  # torch when a check runs: the checks of notebooks 01-03 import without it
 
     generator = torch.Generator().manual_seed(2)
     batch = BC_LOSS_BATCH
@@ -164,24 +173,33 @@ def _bc_loss_cases() -> list[tuple[str, dict, dict, tuple[float, float, float]]]
 
 def _bc_loss_answer(result: Any, situation: str) -> tuple[Any, dict[str, Any]]:
     """``(total, {"pos", "rot", "release"})`` of an answer; feedback if it is not that shape."""
-    try:
-        total, terms = result
-        got_terms = {key: terms[key] for key in ("pos", "rot", "release")}
-    except (TypeError, ValueError, KeyError):
+    keys = ("pos", "rot", "release")
+    if not (isinstance(result, (tuple, list)) and len(result) == 2 and isinstance(result[1], dict)
+            and all(key in result[1] for key in keys)):
         raise CheckFailed(f"bc_loss returned {type(result).__name__} for {situation}; return (total, terms) "
-                          "with terms a dict of the 'pos', 'rot' and 'release' losses") from None
-    return total, got_terms
+                          "with terms a dict of the 'pos', 'rot' and 'release' losses")
+    total, terms = result
+    return total, {key: terms[key] for key in keys}
 
 
 def _check_bc_loss_term(key: str, got: Any, want: Any, target: dict, situation: str) -> None:
     """One term is one number equal to the reference's; else the common mistake that explains it."""
-    import torch
+    import torch  # torch when a check runs: the checks of notebooks 01-03 import without it
 
-    got = torch.as_tensor(got).detach().float()
-    if got.numel() != 1:
-        raise CheckFailed(f"the {key} term of bc_loss for {situation} has shape {tuple(got.shape)}; "
+    try:
+        values = numbers(got)
+    except WrongKind as wrong:
+        raise CheckFailed(f"the {key} term of bc_loss for {situation} is {wrong}; each term is one number, "
+                          "averaged over the batch") from None
+    if values.size != 1:
+        raise CheckFailed(f"the {key} term of bc_loss for {situation} has shape {tuple(values.shape)}; "
                           "each term is one number, averaged over the batch")
-    if torch.allclose(got.reshape(()), want, atol=TENSOR_ATOL):
+    problem = not_finite(values)
+    if problem:
+        raise CheckFailed(f"the {key} term of bc_loss for {situation} is {problem}; each term is one number, "
+                          "averaged over the batch")
+    got = torch.tensor(values.reshape(()), dtype=torch.float32)
+    if torch.allclose(got, want, atol=TENSOR_ATOL):
         return
     mistake = _bc_loss_term_mistake(key, float(got.reshape(())), float(want), target)
     raise CheckFailed(f"the {key} term of bc_loss for {situation} is wrong: {mistake}. Equation "
@@ -191,7 +209,7 @@ def _check_bc_loss_term(key: str, got: Any, want: Any, target: dict, situation: 
 def _bc_loss_term_mistake(key: str, got: float, want: float, target: dict) -> str:
     """Which common mistake gives ``got`` instead of ``want`` for the ``key`` term."""
     width = {"pos": 3, "rot": 4, "release": 1}[key]
-    ratio = got / want
+    ratio = got / want if want else float("inf")
     if width > 1 and abs(ratio - width) < 1e-4:
         return f"it sums the {width} squared differences instead of averaging them"
     if abs(ratio - BC_LOSS_BATCH) < 1e-4:
@@ -204,15 +222,33 @@ def _bc_loss_term_mistake(key: str, got: float, want: float, target: dict) -> st
     return "it is not what the equation says"
 
 
-def _check_bc_loss_total(total: Any, want_total: Any, situation: str) -> None:
-    """The total is the weighted sum of the terms, one number that carries a gradient."""
-    import torch
+def _check_bc_loss_total(total: Any, want_total: Any, pred: dict, situation: str) -> None:
+    """The total is the weighted sum of the terms, one number that carries a gradient back to the prediction."""
+    import torch  # torch when a check runs: the checks of notebooks 01-03 import without it
 
-    total = torch.as_tensor(total)
-    if total.numel() != 1 or not torch.allclose(total.detach().float().reshape(()), want_total, atol=TENSOR_ATOL):
+    try:
+        values = numbers(total)
+    except WrongKind as wrong:
+        raise CheckFailed(f"bc_loss's total for {situation} is {wrong}; the total is one number, the weighted "
+                          "sum of the three terms") from None
+    if values.size != 1 or not torch.allclose(torch.tensor(values.reshape(()), dtype=torch.float32), want_total,
+                                              atol=TENSOR_ATOL):
         raise CheckFailed(f"bc_loss's total for {situation} is wrong although its three terms are right: "
                           "the loss is the weighted sum w_pos·L_pos + w_rot·L_rot + w_release·L_release")
-    if not total.requires_grad:
+    if not _reaches(total, list(pred.values())):
         raise CheckFailed(f"bc_loss's total for {situation} carries no gradient: compute it with torch "
                           "operations on the prediction (no .item(), no numpy), so training can "
                           "backpropagate through it")
+
+
+def _reaches(total: Any, inputs: list) -> bool:
+    """Whether ``total``'s gradient reaches every one of ``inputs`` (the prediction's tensors)."""
+    import torch  # torch when a check runs: the checks of notebooks 01-03 import without it
+
+    if not isinstance(total, torch.Tensor) or not total.requires_grad or total.grad_fn is None:
+        return False
+    try:
+        grads = torch.autograd.grad(total.reshape(()), inputs, allow_unused=True, retain_graph=True)
+    except RuntimeError:  # a graph cut or freed by the answer
+        return False
+    return all(g is not None for g in grads)

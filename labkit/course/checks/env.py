@@ -14,7 +14,11 @@ from collections.abc import Callable
 import numpy as np
 
 from labkit.catalog import Item
-from labkit.course.checks.common import CheckFailed, STAR, PAN, call_answer, passed, fmt, close, item_text, time_limit
+from labkit.course.checks.common import (CheckFailed, STAR, PAN, call_answer, passed, fmt, close, item_text, shown,
+                                         time_limit)
+from labkit.course.checks.kinds import WrongKind, not_finite, numbers
+from labkit.env import INSIDE_Z_TOLERANCE_M, release_rule, rests_inside, to_container_frame
+from labkit.kinematics import quat_to_matrix
 
 __all__ = ["check_release_rule", "check_to_container_frame", "check_rests_inside"]
 
@@ -25,8 +29,6 @@ def check_release_rule(fn: Callable[[int, Item | None, Item | None], Item | None
 
     The reference is :func:`labkit.env.release_rule`.
     """
-    from labkit.env import release_rule
-
     # (release, held, touched, the situation in words, why the cup behaves so)
     cases = [
         (0, None, None, "the cup is on and the tip moves through the air",
@@ -49,7 +51,7 @@ def check_release_rule(fn: Callable[[int, Item | None, Item | None], Item | None
                     on=f"for release={release}, held={held!r}, touched={touched!r}")
         if got is not None:
             if not (isinstance(got, (tuple, list)) and len(got) == 2 and all(isinstance(w, str) for w in got)):
-                raise CheckFailed(f"your release rule returned {got!r} when {situation}; return an item "
+                raise CheckFailed(f"your release rule returned {shown(got)} when {situation}; return an item "
                                   "as a (color, shape) tuple, or None for an empty cup")
             got = tuple(got)
         if got != release_rule(release, held, touched):
@@ -79,9 +81,6 @@ def check_to_container_frame(fn: Callable[[np.ndarray, np.ndarray, np.ndarray], 
 
     The reference is :func:`labkit.env.to_container_frame`.
     """
-    from labkit.env import to_container_frame
-    from labkit.kinematics import quat_to_matrix
-
     container = np.array([0.5, -0.2, 0.0])
     # (container orientation in words, its quaternion (x, y, z, w), the object's offset in world axes)
     cases = [
@@ -96,9 +95,7 @@ def check_to_container_frame(fn: Callable[[np.ndarray, np.ndarray, np.ndarray], 
               f"(quaternion {fmt(quat)})")
         got = call_answer("to_container_frame", fn, obj.copy(), container.copy(), quat.copy(), on=on)
         want = to_container_frame(obj, container, quat)
-        if np.asarray(got).shape != (3,):
-            raise CheckFailed(f"to_container_frame returned shape {np.asarray(got).shape} for the {on}; "
-                              "return the 3 numbers x, y, z of the object's position in the container's frame")
+        got = _position(got, on)
         if close(got, want):
             continue
         rot = quat_to_matrix(quat)
@@ -119,14 +116,27 @@ def check_to_container_frame(fn: Callable[[np.ndarray, np.ndarray, np.ndarray], 
     return passed("to_container_frame", len(cases))
 
 
+def _position(got: object, on: str) -> np.ndarray:
+    """A to_container_frame answer as 3 finite numbers; feedback if it is not that."""
+    expected = "return the 3 numbers x, y, z of the object's position in the container's frame"
+    try:
+        values = numbers(got)
+    except WrongKind as wrong:
+        raise CheckFailed(f"to_container_frame returned {wrong} for the {on}; {expected}") from None
+    if values.shape != (3,):
+        raise CheckFailed(f"to_container_frame returned shape {values.shape} for the {on}; {expected}")
+    problem = not_finite(values)
+    if problem:
+        raise CheckFailed(f"to_container_frame returned {fmt(values)} for the {on}: {problem}; {expected}")
+    return values
+
+
 @time_limit()
 def check_rests_inside(fn: Callable[..., bool]) -> None:
     """Check ``fn(local_pos, inner_half_extent_m, floor_m, z_tolerance_m=...) -> bool``.
 
     The reference is :func:`labkit.env.rests_inside`.
     """
-    from labkit.env import INSIDE_Z_TOLERANCE_M, rests_inside
-
     half = (0.05, 0.03)
     floor = 0.01
     tol = INSIDE_Z_TOLERANCE_M
@@ -154,7 +164,7 @@ def check_rests_inside(fn: Callable[..., bool]) -> None:
               + (f", z_tolerance_m={z_tol}" if z_tol is not None else ""))
         got = call_answer("rests_inside", fn, np.array(local), half, floor, on=on, **kwargs)
         if not isinstance(got, (bool, np.bool_)):
-            raise CheckFailed(f"rests_inside returned {type(got).__name__} {got!r} for {where} ({on}); "
+            raise CheckFailed(f"rests_inside returned {type(got).__name__} {shown(got)} for {where} ({on}); "
                               "return True or False")
         want = rests_inside(np.array(local), half, floor, z_tol if z_tol is not None else tol)
         if bool(got) != want:

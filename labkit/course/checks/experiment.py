@@ -2,8 +2,8 @@
 
 The reference functions a student replaces, each with its check:
 
-- :func:`labkit.evaluation.success_interval` (the Wilson interval of a success rate): :func:`check_success_interval`
-- :func:`labkit.experiment.average_success` (the mean validation success from an epoch on, not the best): :func:`check_average_success`
+- :func:`labkit.stats.success_interval` (the Wilson interval of a success rate): :func:`check_success_interval`
+- :func:`labkit.stats.average_success` (the mean validation success from an epoch on, not the best): :func:`check_average_success`
 """
 
 from __future__ import annotations
@@ -12,7 +12,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-from labkit.course.checks.common import CheckFailed, ATOL, call_answer, passed, close, time_limit
+from labkit.course.checks.common import CheckFailed, ATOL, call_answer, passed, close, fmt, shown, time_limit
+from labkit.course.checks.kinds import WrongKind, not_finite, numbers
+from labkit.stats import Z_95, success_interval
 
 __all__ = ["check_success_interval", "check_average_success"]
 
@@ -21,19 +23,14 @@ __all__ = ["check_success_interval", "check_average_success"]
 def check_success_interval(fn: Callable[[int, int], tuple[float, float]]) -> None:
     """Check ``fn(successes, episodes) -> (low, high)``: the Wilson score 95 % interval of a success rate.
 
-    The reference is :func:`labkit.evaluation.success_interval`.
+    The reference is :func:`labkit.stats.success_interval`.
     """
-    from labkit.evaluation import Z_95, success_interval
-
     cases = [(85, 100), (50, 100), (0, 100), (100, 100), (3, 40), (1, 1)]
     for k, n in cases:
         on = f"{k}/{n} successes"
         got = call_answer("success_interval", fn, k, n, on=f"for {on}")
         want = success_interval(k, n)
-        try:
-            low, high = (float(v) for v in got)
-        except (TypeError, ValueError):
-            raise CheckFailed(f"success_interval returned {got!r} for {on}; return two numbers (low, high)") from None
+        low, high = _interval(got, on)
         if close((low, high), want, atol=1e-4):
             continue
         p = k / n
@@ -53,6 +50,22 @@ def check_success_interval(fn: Callable[[int, int], tuple[float, float]]) -> Non
     return passed("success_interval", len(cases))
 
 
+def _interval(got: object, on: str) -> tuple[float, float]:
+    """A success_interval answer as two finite numbers; feedback if it is not that."""
+    expected = "return two numbers (low, high)"
+    try:
+        values = numbers(got)
+    except WrongKind as wrong:
+        raise CheckFailed(f"success_interval returned {wrong} for {on}; {expected}") from None
+    if values.shape != (2,):
+        raise CheckFailed(f"success_interval returned {shown(got)} for {on}; {expected}")
+    problem = not_finite(values)
+    if problem:
+        raise CheckFailed(f"success_interval returned {fmt(values)} for {on}: {problem}; {expected}, fractions "
+                          "between 0 and 1")
+    return float(values[0]), float(values[1])
+
+
 @time_limit()
 def check_average_success(fn: Callable[[list[dict], int], float]) -> None:
     """Check ``fn(history, from_epoch) -> float``: mean validation success of the evaluations at epochs >= from_epoch.
@@ -66,10 +79,7 @@ def check_average_success(fn: Callable[[list[dict], int], float]) -> None:
     for from_epoch, want in cases:
         on = f"from epoch {from_epoch} of a 20-epoch history evaluated every 5 epochs"
         got = call_answer("average_success", fn, [dict(h) for h in history], from_epoch, on=f"for {on}")
-        try:
-            got = float(got)
-        except (TypeError, ValueError):
-            raise CheckFailed(f"average_success returned {got!r} {on}; return one number") from None
+        got = _one_number(got, on)
         if abs(got - want) < ATOL:
             continue
         evaluated = [h for h in history if "success_rate" in h]
@@ -82,3 +92,17 @@ def check_average_success(fn: Callable[[list[dict], int], float]) -> None:
             mistake = "average the success_rate of the records that have one, at epochs from from_epoch on"
         raise CheckFailed(f"average_success returned {got:.4f} {on}: {mistake}.")
     return passed("average_success", len(cases))
+
+
+def _one_number(got: object, on: str) -> float:
+    """An average_success answer as one finite number; feedback if it is not that."""
+    try:
+        values = numbers(got)
+    except WrongKind as wrong:
+        raise CheckFailed(f"average_success returned {wrong} {on}; return one number") from None
+    if values.shape != ():
+        raise CheckFailed(f"average_success returned {shown(got)} {on}; return one number")
+    problem = not_finite(values)
+    if problem:
+        raise CheckFailed(f"average_success returned {problem} {on}; return one number, a mean of success rates")
+    return float(values)

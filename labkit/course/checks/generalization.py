@@ -12,8 +12,11 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from labkit import catalog
 from labkit.catalog import Instruction, Item
-from labkit.course.checks.common import CheckFailed, call_answer, item_text, passed, time_limit
+from labkit.course.checks.common import CheckFailed, call_answer, item_text, passed, shown, time_limit
+from labkit.course.checks.kinds import is_lazy
+from labkit.tasks import HELD_OUT_WORDINGS, SEEN_WORDINGS, lookalikes, say
 
 __all__ = ["check_lookalikes", "check_wording_of"]
 
@@ -32,17 +35,10 @@ def check_lookalikes(fn: Callable[[Item, Item], list[Item]]) -> None:
 
     The reference is :func:`labkit.tasks.lookalikes`.
     """
-    from labkit import catalog
-    from labkit.tasks import lookalikes
-
     for instruction in _INSTRUCTIONS:
         pick, place = instruction.pick, instruction.place
         on = f"for {item_text(pick)} and {item_text(place)}"
-        got = call_answer("lookalikes", fn, pick, place, on=on)
-        try:
-            got_set = {tuple(item) for item in got}
-        except TypeError:
-            raise CheckFailed(f"lookalikes returned {got!r} {on}; return a list of (color, shape) items") from None
+        got_set = _items(call_answer("lookalikes", fn, pick, place, on=on), on)
         want = set(lookalikes(pick, place))
         if got_set == want:
             continue
@@ -61,6 +57,23 @@ def check_lookalikes(fn: Callable[[Item, Item], list[Item]]) -> None:
     return passed("lookalikes", len(_INSTRUCTIONS))
 
 
+def _items(got: object, on: str) -> set[Item]:
+    """A lookalikes answer as a set of (color, shape) items; feedback if it is not a list of them."""
+    expected = "return a list of (color, shape) items"
+    if is_lazy(got):
+        raise CheckFailed(f"lookalikes returned a generator {on}; {expected} (a generator can be read only once: "
+                          "wrap it in list(...))")
+    if not isinstance(got, (list, tuple, set, frozenset)):
+        raise CheckFailed(f"lookalikes returned {shown(got)} {on}; {expected}")
+    items = set()
+    for item in got:
+        if not (isinstance(item, (tuple, list)) and len(item) == 2 and all(isinstance(word, str) for word in item)):
+            raise CheckFailed(f"lookalikes returned {shown(item)} among its items {on}; each item is a (color, shape) "
+                              "pair of words, e.g. ('cyan', 'star')")
+        items.add(tuple(item))
+    return items
+
+
 @time_limit()
 def check_wording_of(fn: Callable[[str, Instruction], str]) -> None:
     """Check ``fn(sentence, instruction) -> wording``: the sentence with the object's name replaced by
@@ -68,15 +81,13 @@ def check_wording_of(fn: Callable[[str, Instruction], str]) -> None:
 
     The reference is :func:`labkit.tasks.wording_of`.
     """
-    from labkit.tasks import HELD_OUT_WORDINGS, SEEN_WORDINGS, say
-
     cases = 0
     for instruction in _INSTRUCTIONS:
         for wording in (*SEEN_WORDINGS, *HELD_OUT_WORDINGS):
             sentence = say(instruction, wording)
             got = call_answer("wording_of", fn, sentence, instruction, on=f"for {sentence!r}")
             cases += 1
-            if got == wording:
+            if isinstance(got, str) and got == wording:
                 continue
             if not isinstance(got, str):
                 mistake = "return the wording as a string"
@@ -86,5 +97,5 @@ def check_wording_of(fn: Callable[[str, Instruction], str]) -> None:
                 mistake = "'{pick}' stands for the object and '{place}' for the container, in that order"
             else:
                 mistake = "replace the whole names ('" + " ".join(instruction.pick) + "'), and nothing else"
-            raise CheckFailed(f"wording_of returned {got!r} for {sentence!r}: {mistake}.")
+            raise CheckFailed(f"wording_of returned {shown(got)} for {sentence!r}: {mistake}.")
     return passed("wording_of", cases)

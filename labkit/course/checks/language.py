@@ -13,20 +13,24 @@ from typing import Any
 
 import numpy as np
 
-from labkit.course.checks.common import CheckFailed, TENSOR_ATOL, call_answer, passed, time_limit
+from labkit.course.checks.common import CheckFailed, TENSOR_ATOL, answer_values, call_answer, passed, time_limit
+from labkit.course.checks.kinds import WrongKind, numbers
 
 __all__ = ["check_cosine_similarity", "check_mean_pool"]
 
 
-def _as_tensor(got: Any) -> Any:
-    """A student's answer as a float tensor, or None when it is not a tensor or an array."""
-    import torch
+def _as_tensor(name: str, got: Any, what: str, holds: str) -> Any:
+    """A student's answer (a tensor, or a numpy array) as float32 CPU values; feedback for anything else."""
+    import torch  # torch when a check runs: the checks of notebooks 01-03 import without it
 
-    if isinstance(got, torch.Tensor):
-        return got.detach().float()
     if isinstance(got, np.ndarray):
-        return torch.from_numpy(got).float()
-    return None
+        try:
+            got = torch.from_numpy(numbers(got))
+        except WrongKind as wrong:
+            raise CheckFailed(f"{name} returned {wrong} for {what}; return a tensor") from None
+    if not isinstance(got, torch.Tensor):
+        raise CheckFailed(f"{name} returned {type(got).__name__} for {what}; return a tensor")
+    return answer_values(name, got, f"for {what}", holds)
 
 
 @time_limit()
@@ -35,6 +39,7 @@ def check_cosine_similarity(fn: Callable[[Any, Any], Any]) -> None:
 
     The reference is :func:`labkit.language.cosine_similarity`.
     """
+    # torch when a check runs: the checks of notebooks 01-03 import without it
     import torch
 
     from labkit.language import cosine_similarity
@@ -55,9 +60,7 @@ def check_cosine_similarity(fn: Callable[[Any, Any], Any]) -> None:
     for what, a, b in cases:
         got_raw = call_answer("cosine_similarity", fn, a.clone(), b.clone(), on=f"for {what}")
         want = cosine_similarity(a, b)
-        got = _as_tensor(got_raw)
-        if got is None:
-            raise CheckFailed(f"cosine_similarity returned {type(got_raw).__name__} for {what}; return a tensor")
+        got = _as_tensor("cosine_similarity", got_raw, what, "the (n, m) cosines, each in [-1, 1]")
         if tuple(got.shape) != tuple(want.shape):
             if tuple(got.shape) == tuple(want.T.shape):
                 mistake = "rows and columns are swapped: entry (i, j) is row i of a against row j of b"
@@ -94,6 +97,7 @@ def check_mean_pool(fn: Callable[[Any, Any], Any]) -> None:
     ``token_vectors`` is (B, T, d) float, ``attention_mask`` (B, T) integers, 1 for a real token and 0
     for padding, as the tokenizer gives them. The reference is :func:`labkit.language.mean_pool`.
     """
+    # torch when a check runs: the checks of notebooks 01-03 import without it
     import torch
 
     from labkit.language import mean_pool
@@ -109,9 +113,7 @@ def check_mean_pool(fn: Callable[[Any, Any], Any]) -> None:
         vectors, mask = _padded_batch(generator, lengths, d)
         got_raw = _call_mean_pool(fn, vectors, mask, what)
         want = mean_pool(vectors, mask)
-        got = _as_tensor(got_raw)
-        if got is None:
-            raise CheckFailed(f"mean_pool returned {type(got_raw).__name__} for {what}; return a tensor")
+        got = _as_tensor("mean_pool", got_raw, what, "one d-dimensional vector per text, (B, d)")
         if tuple(got.shape) != tuple(want.shape):
             raise CheckFailed(f"mean_pool returned shape {tuple(got.shape)} for {what}: "
                               f"{_mean_pool_shape_mistake(got, mask)}.")
@@ -123,7 +125,7 @@ def check_mean_pool(fn: Callable[[Any, Any], Any]) -> None:
 
 def _padded_batch(generator: Any, lengths: Sequence[int], d: int) -> tuple[Any, Any]:
     """(B, T, d) random token vectors and their (B, T) mask for texts of ``lengths`` tokens, padded to the longest."""
-    import torch
+    import torch  # torch when a check runs: the checks of notebooks 01-03 import without it
 
     t = max(lengths)
     vectors = torch.randn(len(lengths), t, d, generator=generator)
@@ -153,7 +155,7 @@ def _mean_pool_shape_mistake(got: Any, mask: Any) -> str:
 
 def _mean_pool_mistake(got: Any, vectors: Any, mask: Any) -> str:
     """Which common mistake gives ``got``, of the right shape but the wrong values."""
-    import torch
+    import torch  # torch when a check runs: the checks of notebooks 01-03 import without it
 
     m = mask.unsqueeze(-1).float()
     if torch.allclose(got, vectors.mean(dim=1), atol=1e-4):

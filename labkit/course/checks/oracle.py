@@ -14,7 +14,12 @@ from typing import Any
 import numpy as np
 
 from labkit.catalog import Instruction, Item
-from labkit.course.checks.common import CheckFailed, ATOL, STAR, PAN, call_answer, passed, fmt, close, time_limit
+from labkit.course.checks.common import (CheckFailed, ATOL, STAR, PAN, call_answer, passed, fmt, close, error_text,
+                                         shown, time_limit)
+from labkit.course.checks.kinds import WrongKind, not_finite, numbers
+from labkit.env import WORKSPACE_M, ActionError, validate_action
+from labkit.kinematics import quat_to_matrix
+from labkit.oracle import APPROACH_HEIGHT_M, PRESS_DEPTH_M, STEP_NAMES, waypoint, yaw_quat
 
 __all__ = ["check_waypoint", "check_yaw_quat"]
 
@@ -60,8 +65,6 @@ def check_waypoint(fn: Callable[[Any, int], tuple[np.ndarray, int]]) -> None:
 
     The reference is :func:`labkit.oracle.waypoint`.
     """
-    from labkit.oracle import APPROACH_HEIGHT_M, PRESS_DEPTH_M, STEP_NAMES, waypoint
-
     scenes = [PlanningScene(STAR, PAN, (0.52, 0.17, 0.0), (0.54, -0.18, 0.0)),
               PlanningScene(("red", "block"), ("green", "bowl"), (0.40, -0.25, 0.0), (0.62, 0.21, 0.0))]
     up = np.array([0.0, 0.0, APPROACH_HEIGHT_M])
@@ -73,15 +76,11 @@ def check_waypoint(fn: Callable[[Any, int], tuple[np.ndarray, int]]) -> None:
         swapped = scene.drop_point(pick, place)
         for step, name in enumerate(STEP_NAMES):
             on = f"action {step + 1} ({name}) of '{scene.instruction.text}'"
+            want_target, want_release = waypoint(scene, step)  # before the answer has the scene
             result = call_answer("waypoint", fn, scene, step, on=on)
-            try:
-                target, release = result
-            except (TypeError, ValueError):
-                raise CheckFailed(f"waypoint returned {result!r} for {on}; return (target, release)") from None
-            want_target, want_release = waypoint(scene, step)
-            if np.asarray(target).shape != (3,):
-                raise CheckFailed(f"waypoint's target for {on} has shape {np.asarray(target).shape}; "
-                                  "give the tip's x, y, z in metres")
+            if not (isinstance(result, (tuple, list)) and len(result) == 2):
+                raise CheckFailed(f"waypoint returned {shown(result)} for {on}; return (target, release)")
+            target, release = _target(result[0], on), _release(result[1], on)
             if not close(target, want_target):
                 guesses = {
                     "the grasp point itself": grasp, "below the grasp point": grasp - up,
@@ -101,13 +100,41 @@ def check_waypoint(fn: Callable[[Any, int], tuple[np.ndarray, int]]) -> None:
                     3: "the fourth goes down to the drop point (drop_point(container, held))",
                 }[step]
                 raise CheckFailed(f"waypoint's target {fmt(target)} for {on} is wrong: {what}; {rule}.")
-            if int(release) != want_release:
+            if release != want_release:
                 why = ("the cup lets go only at the drop point, in the last action" if want_release
                        else "the cup must stay on here: release=1 turns it off, so it would grip nothing "
                             "or drop the object")
-                raise CheckFailed(f"waypoint's release flag {int(release)} for {on} is wrong: {why}.")
+                raise CheckFailed(f"waypoint's release flag {release} for {on} is wrong: {why}.")
             cases += 1
     return passed("waypoint", cases)
+
+
+def _target(target: Any, on: str) -> np.ndarray:
+    """A waypoint's target as 3 finite numbers (metres); feedback if it is not that."""
+    try:
+        values = numbers(target)
+    except WrongKind as wrong:
+        raise CheckFailed(f"waypoint's target for {on} is {wrong}; give the tip's x, y, z in metres") from None
+    if values.shape != (3,):
+        raise CheckFailed(f"waypoint's target for {on} has shape {values.shape}; give the tip's x, y, z in metres")
+    problem = not_finite(values)
+    if problem:
+        raise CheckFailed(f"waypoint's target {fmt(values)} for {on} holds {problem}; give the tip's x, y, z in "
+                          "metres")
+    return values
+
+
+#: Where :func:`_release` puts the tip while it asks the env about a release flag: the workspace's centre.
+_PROBE_POS_M = WORKSPACE_M.mean(axis=1)
+
+
+def _release(release: Any, on: str) -> int:
+    """A waypoint's release flag as the env takes it (:func:`labkit.env.validate_action`: exactly 0 or 1)."""
+    try:
+        _, _, released = validate_action({"pos": _PROBE_POS_M, "rot": (0.0, 0.0, 0.0, 1.0), "release": release})
+    except ActionError as error:
+        raise CheckFailed(f"waypoint's release flag for {on} is one the env refuses: {error_text(error)}") from None
+    return int(released)
 
 
 @time_limit()
@@ -117,9 +144,6 @@ def check_yaw_quat(fn: Callable[[float], np.ndarray]) -> None:
     ``q`` and ``-q`` are the same rotation, so either is accepted. The reference is
     :func:`labkit.oracle.yaw_quat`.
     """
-    from labkit.kinematics import quat_to_matrix
-    from labkit.oracle import yaw_quat
-
     def turned_by(matrix: np.ndarray) -> float:
         return float(np.arctan2(matrix[1, 0], matrix[0, 0]))  # where the tip's x axis points
 
@@ -129,9 +153,7 @@ def check_yaw_quat(fn: Callable[[float], np.ndarray]) -> None:
     yaws = [0.0, 0.4, -1.2, np.pi / 2]
     for yaw in yaws:
         on = f"yaw_rad={yaw:.3f}"
-        got = np.asarray(call_answer("yaw_quat", fn, yaw, on=f"for {on}"), dtype=float)
-        if got.shape != (4,):
-            raise CheckFailed(f"yaw_quat returned shape {got.shape} for {on}; return 4 numbers (x, y, z, w)")
+        got = _quaternion(call_answer("yaw_quat", fn, yaw, on=f"for {on}"), on)
         norm = float(np.linalg.norm(got))
         if abs(norm - 1.0) > ATOL:
             raise CheckFailed(f"yaw_quat returned a quaternion of norm {norm:.4f} for {on}; "
@@ -157,3 +179,17 @@ def check_yaw_quat(fn: Callable[[float], np.ndarray]) -> None:
             mistake = f"it points down but is turned by {np.degrees(turned):.1f} degrees"
         raise CheckFailed(f"yaw_quat({yaw:.3f}) is wrong: {mistake}.")
     return passed("yaw_quat", len(yaws))
+
+
+def _quaternion(got: Any, on: str) -> np.ndarray:
+    """A yaw_quat answer as 4 finite numbers; feedback if it is not that."""
+    try:
+        values = numbers(got)
+    except WrongKind as wrong:
+        raise CheckFailed(f"yaw_quat returned {wrong} for {on}; return 4 numbers (x, y, z, w)") from None
+    if values.shape != (4,):
+        raise CheckFailed(f"yaw_quat returned shape {values.shape} for {on}; return 4 numbers (x, y, z, w)")
+    problem = not_finite(values)
+    if problem:
+        raise CheckFailed(f"yaw_quat returned {fmt(values)} for {on}: {problem}; return 4 numbers (x, y, z, w)")
+    return values

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from labkit.course.checks.common import CheckFailed, call_answer, passed, time_limit
+from labkit.course.checks.common import CheckFailed, answer_values, call_answer, passed, time_limit
 
 __all__ = ["check_stack_frames", "check_early_fusion"]
 
@@ -24,7 +24,7 @@ def check_stack_frames(fn: Callable[[Sequence[Any], int], list[Any]]) -> None:
 
     The reference is :func:`labkit.stacking.stack_frames`.
     """
-    from labkit.stacking import stack_frames
+    from labkit.stacking import stack_frames  # labkit.stacking imports torch: notebooks 01-03 import the checks without it
 
     cases = 0
     for n in (4, 1, 3):
@@ -34,18 +34,18 @@ def check_stack_frames(fn: Callable[[Sequence[Any], int], list[Any]]) -> None:
             got = call_answer("stack_frames", fn, list(history), n, on=f"for a {on}")
             want = stack_frames(history, n)
             got = list(got) if isinstance(got, (list, tuple)) else got
-            if got == want:
+            if isinstance(got, list) and _same_entries(got, want):
                 cases += 1
                 continue
             if not isinstance(got, list):
                 mistake = f"it returned {type(got).__name__}; return a list of n entries of history"
             elif len(got) != n:
                 mistake = f"it returned {len(got)} entries; the stack always holds n"
-            elif got == want[::-1]:
+            elif _same_entries(got, want[::-1]):
                 mistake = "the entries are newest first; the stack is oldest first, the current observation last"
-            elif got[-1] != history[-1]:
+            elif not _same_entry(got[-1], history[-1]):
                 mistake = "the last entry must be the current observation, history[-1]"
-            elif any(entry not in history for entry in got):
+            elif any(not any(_same_entry(entry, h) for h in history) for entry in got):
                 mistake = "it holds something that is not an entry of history: repeat the first entry instead"
             elif length < n:
                 mistake = "before n observations exist, the missing older ones are copies of the first, history[0]"
@@ -55,12 +55,22 @@ def check_stack_frames(fn: Callable[[Sequence[Any], int], list[Any]]) -> None:
     return passed("stack_frames", cases)
 
 
+def _same_entry(got: Any, entry: str) -> bool:
+    """An answer's entry is history's ``entry`` (the check's entries are strings; an array's ``==`` is not asked)."""
+    return isinstance(got, str) and got == entry
+
+
+def _same_entries(got: list, want: list[str]) -> bool:
+    return len(got) == len(want) and all(_same_entry(g, w) for g, w in zip(got, want))
+
+
 @time_limit()
 def check_early_fusion(fn: Callable[[Any], Any]) -> None:
     """Check ``fn(frames) -> (B, n·C, H, W)`` for stacked frames (B, n, C, H, W).
 
     The reference is :func:`labkit.stacking.early_fusion`.
     """
+    # torch when a check runs: the checks of notebooks 01-03 import without it
     import torch
 
     from labkit.stacking import early_fusion
@@ -75,6 +85,10 @@ def check_early_fusion(fn: Callable[[Any], Any]) -> None:
             shape_got = tuple(got.shape) if isinstance(got, torch.Tensor) else type(got).__name__
             raise CheckFailed(f"early_fusion returned {shape_got} for {on}; the result is (B, n·C, H, W): "
                               "one image per batch element with n·C channels")
+        if got.dtype != want.dtype:
+            raise CheckFailed(f"early_fusion returned dtype {got.dtype} for {on}; keep the frames' dtype "
+                              f"({want.dtype}): fusing only moves their numbers")
+        got = answer_values("early_fusion", got, f"for {on}", "the frames' own numbers, (B, n·C, H, W)")
         if torch.equal(got, want):
             continue
         interleaved = frames.transpose(1, 2).reshape(want.shape)

@@ -1,0 +1,42 @@
+"""``checks.exercise(my_fn, labkit_fn)``: a notebook runs on whether or not an exercise is answered.
+
+Why here, beside the checks: it is the one course-kit name a notebook calls besides a check, so a
+notebook needs only ``from labkit.course import checks``; and it costs nothing to import, where
+:mod:`labkit.course.coursekit` (which makes the student notebooks) pulls nbformat in.
+``labkit.course.coursekit.exercise`` is this same function, kept for labkit 0.7.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+__all__ = ["exercise"]
+
+R = TypeVar("R")
+
+
+def exercise(student_fn: Callable[..., R], reference_fn: Callable[..., R]) -> Callable[..., R]:
+    """Wrap a student's exercise function so the notebook runs whether or not it is answered.
+
+    The first call tries ``student_fn``. If it raises ``NotImplementedError``, one line is printed
+    (it names neither the hint, which the check cell already showed, nor the reference function,
+    whose source would give the answer away), and ``reference_fn`` answers this call and every
+    later one. Otherwise ``student_fn`` is used.
+    Any other exception from ``student_fn`` propagates: a wrong answer should be seen.
+    """
+    use_reference = False
+
+    @functools.wraps(student_fn)
+    def call(*args: Any, **kwargs: Any) -> R:
+        nonlocal use_reference
+        if not use_reference:
+            try:
+                return student_fn(*args, **kwargs)
+            except NotImplementedError:
+                use_reference = True
+                print("Exercise not answered yet: the cells below use labkit's own version until you answer it.")
+        return reference_fn(*args, **kwargs)
+
+    return call
