@@ -11,7 +11,7 @@ __all__ = ["ActionError", "Instruction", "InstructionError", "PutInEnv", "parse_
            "InstructionPanel", "RolloutReplay",
            "Oracle", "collect_demos", "DemoDataset", "ObjectEmbedding", "stack_frames", "LanguageEncoder",
            "Policy", "load_policy", "train", "evaluate"]
-__version__ = "0.6.0"
+__version__ = "0.7.0"
 
 
 def _register() -> None:

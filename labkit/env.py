@@ -27,7 +27,7 @@ import numpy as np
 from gymnasium import spaces
 
 from labkit import catalog, tasks
-from labkit.argcheck import positive_int
+from labkit.argcheck import positive_int, seed_int
 from labkit.assets import TABLE_X_RANGE_M, TABLE_Y_RANGE_M, AssetLibrary, ShapeInfo, asset_library
 from labkit.catalog import Instruction, Item
 from labkit.kinematics import HOME_JOINTS_RAD, ROBOT_BASE_POSE, inverse_kinematics
@@ -503,6 +503,10 @@ class PutInEnv(gym.Env):
         Without an ``instruction`` the task, the distractors and the wording are drawn from the seed as
         ``n_distractors``, ``distractor_sampler``, ``wording`` and ``split`` say (:mod:`labkit.tasks`).
         """
+        if seed is not None:
+            seed = seed_int(seed)  # gymnasium's own refusal is not a ValueError and names no range
+        if options is not None and not isinstance(options, dict):
+            raise ValueError(f"reset options are a dict ('instruction', 'distractors'), got {type(options).__name__}")
         super().reset(seed=seed)
         options = dict(options or {})
         unknown = set(options) - {"instruction", "distractors"}

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from labkit.argcheck import positive_int
+from labkit.argcheck import MAX_SEED, positive_int, seed_int
 from labkit.env import PutInEnv
 from labkit.oracle import waypoint
 from labkit.rollouts import rollout  # evaluate's loop; notebooks 04, 06 and 08 call it as evaluation.rollout
@@ -46,6 +46,9 @@ def evaluate(policy, episodes: int = 40, seed: int = 0, task: Task | None = None
     it); ``None``: wherever the policy already is (a loaded checkpoint: the CPU). In fp32 on every device.
     """
     positive_int(episodes, "episodes")
+    seed_int(seed)
+    if seed + episodes + len(exclude_seeds or ()) > MAX_SEED:
+        raise ValueError(f"seeds {seed}.. run past the largest seed (2**64 - 1): start lower")
     if device is not None:
         from labkit.devices import resolve_device  # torch only when a device is asked for: this module is torch-free
 

@@ -282,6 +282,7 @@ class Policy(nn.Module):
 
     def _history_batch(self, history: list[dict[str, np.ndarray]], instruction: str) -> dict[str, torch.Tensor]:
         """A batch of one from the latest observation of ``history`` (earlier ones feed the frame stack)."""
+        _check_history(history, instruction)
         stacked = stack_observations(history, self.config.frames)
         batch = {k: torch.from_numpy(v).unsqueeze(0) for k, v in stacked.items() if k != "ee_state"}
         batch["ee_state"] = torch.from_numpy(history[-1]["ee_state"]).unsqueeze(0)
@@ -320,6 +321,25 @@ class Policy(nn.Module):
             "rot": (rot / np.linalg.norm(rot)).astype(np.float32),
             "release": int(out["release"][0].item() > 0.5),
         }
+
+
+def _check_history(history: object, instruction: object) -> None:
+    """What :meth:`Policy.act` is given must be the env's observations and a sentence: else say what is wanted."""
+    wanted = ("a non-empty list of the env's observations (dicts with numpy arrays rgb_top, rgb_front (H, W, 3), "
+              "seg_top, seg_front (H, W) and ee_state (2,))")
+    if not isinstance(instruction, str):
+        raise ValueError(f"the instruction is a sentence (str), got {type(instruction).__name__}")
+    if not isinstance(history, (list, tuple)) or not history:
+        raise ValueError(f"history must be {wanted}, got {type(history).__name__} of length "
+                         f"{len(history) if isinstance(history, (list, tuple)) else '-'}")
+    for t, obs in enumerate(history):
+        shapes = {f"rgb_{v}": 3 for v in VIEWS} | {f"seg_{v}": 2 for v in VIEWS} | {"ee_state": 1}
+        if not isinstance(obs, dict) or not all(isinstance(obs.get(k), np.ndarray) and obs[k].ndim == nd
+                                                for k, nd in shapes.items()):
+            raise ValueError(f"observation {t} of the history is not one the env gives; history must be {wanted}")
+        if any(obs[f"rgb_{v}"].shape[2] != 3 or obs[f"rgb_{v}"].shape[:2] != obs[f"seg_{v}"].shape for v in VIEWS) \
+                or obs["ee_state"].shape != (EE_STATE_SIZE,):
+            raise ValueError(f"observation {t} of the history has arrays of the wrong shapes; history must be {wanted}")
 
 
 # ------------------------------------------------------------------ the loss (§3.3.4, equations 1–3)

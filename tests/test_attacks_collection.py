@@ -40,6 +40,7 @@ from labkit.demos import (
 )
 from labkit.rollouts import DemoFormatError
 from labkit.shards import ShardsIncompleteError, merge_shards
+from processes import session_processes  # tests/processes.py
 
 REPO = Path(__file__).resolve().parents[1]
 SIZE = (16, 32)
@@ -660,17 +661,6 @@ def test_the_collect_command_refuses_an_unwritable_or_file_out(tmp_path, capsys)
 # --------------------------------------------------------------------------- interruption: the parent killed
 
 
-def session_processes(sid: int) -> list[int]:
-    """Live processes of session ``sid`` (Linux /proc): a collection's parent, workers and resource tracker."""
-    pids = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[3]) == sid and fields[0] not in ("Z", "X"):  # after the name: state, ppid, pgrp, session
-            pids.append(int(stat.parent.name))
-    return pids
 
 
 def start_collection(out: Path, log: Path) -> subprocess.Popen:

@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import pytest
+from processes import session_processes  # tests/processes.py
 
 REPO = Path(__file__).resolve().parents[1]
 TIMEOUT_S = 120  # each run below takes a few seconds (two 16x32 episodes); a hang hits this
@@ -86,17 +87,6 @@ def test_a_finished_collection_leaves_no_worker_running(tmp_path):
     assert not [t for t in threading.enumerate() if "ExecutorManager" in type(t).__name__]
 
 
-def session_processes(sid: int) -> list[int]:
-    """Processes of session ``sid`` still alive (Linux /proc)."""
-    pids = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[3]) == sid and fields[0] != "Z":  # fields after the name: state, ppid, pgrp, session
-            pids.append(int(stat.parent.name))
-    return pids
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc (Linux)")

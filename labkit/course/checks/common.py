@@ -148,6 +148,24 @@ def answer_values(name: str, got: Any, on: str, holds: str) -> Any:
     return values
 
 
+def finite_numbers(got: Any, shape: tuple[int, ...], wrong_kind: str, wrong_shape: str, not_finite: str) -> np.ndarray:
+    """An answer as finite numbers of ``shape``; else feedback from the check's own three sentences.
+
+    The sentences are templates: ``{wrong}`` (what kind of value came back), ``{shape}``, ``{values}``,
+    ``{shown}`` (the answer, cut short) and ``{problem}`` (NaN, infinity) are filled in.
+    """
+    try:
+        values = kinds.numbers(got)
+    except kinds.WrongKind as wrong:
+        raise CheckFailed(wrong_kind.format(wrong=wrong)) from None
+    if values.shape != shape:
+        raise CheckFailed(wrong_shape.format(shape=values.shape, shown=shown(got)))
+    problem = kinds.not_finite(values)
+    if problem:
+        raise CheckFailed(not_finite.format(values=fmt(values), problem=problem))
+    return values
+
+
 def passed(name: str, cases: int) -> None:
     """The one line a right answer prints (docs/instructors.md counts these when grading)."""
     print(f"✓ {name}: all {cases} cases pass")

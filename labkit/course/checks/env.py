@@ -14,9 +14,8 @@ from collections.abc import Callable
 import numpy as np
 
 from labkit.catalog import Item
-from labkit.course.checks.common import (CheckFailed, STAR, PAN, call_answer, passed, fmt, close, item_text, shown,
+from labkit.course.checks.common import (CheckFailed, finite_numbers, STAR, PAN, call_answer, passed, fmt, close, item_text, shown,
                                          time_limit)
-from labkit.course.checks.kinds import WrongKind, not_finite, numbers
 from labkit.env import INSIDE_Z_TOLERANCE_M, release_rule, rests_inside, to_container_frame
 from labkit.kinematics import quat_to_matrix
 
@@ -119,16 +118,9 @@ def check_to_container_frame(fn: Callable[[np.ndarray, np.ndarray, np.ndarray], 
 def _position(got: object, on: str) -> np.ndarray:
     """A to_container_frame answer as 3 finite numbers; feedback if it is not that."""
     expected = "return the 3 numbers x, y, z of the object's position in the container's frame"
-    try:
-        values = numbers(got)
-    except WrongKind as wrong:
-        raise CheckFailed(f"to_container_frame returned {wrong} for the {on}; {expected}") from None
-    if values.shape != (3,):
-        raise CheckFailed(f"to_container_frame returned shape {values.shape} for the {on}; {expected}")
-    problem = not_finite(values)
-    if problem:
-        raise CheckFailed(f"to_container_frame returned {fmt(values)} for the {on}: {problem}; {expected}")
-    return values
+    return finite_numbers(got, (3,), f"to_container_frame returned {{wrong}} for the {on}; {expected}",
+                          f"to_container_frame returned shape {{shape}} for the {on}; {expected}",
+                          f"to_container_frame returned {{values}} for the {on}: {{problem}}; {expected}")
 
 
 @time_limit()

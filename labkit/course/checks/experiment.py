@@ -12,7 +12,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from labkit.course.checks.common import CheckFailed, ATOL, call_answer, passed, close, fmt, shown, time_limit
+from labkit.course.checks.common import CheckFailed, ATOL, finite_numbers, call_answer, passed, close, shown, time_limit
 from labkit.course.checks.kinds import WrongKind, not_finite, numbers
 from labkit.stats import Z_95, success_interval
 
@@ -53,16 +53,10 @@ def check_success_interval(fn: Callable[[int, int], tuple[float, float]]) -> Non
 def _interval(got: object, on: str) -> tuple[float, float]:
     """A success_interval answer as two finite numbers; feedback if it is not that."""
     expected = "return two numbers (low, high)"
-    try:
-        values = numbers(got)
-    except WrongKind as wrong:
-        raise CheckFailed(f"success_interval returned {wrong} for {on}; {expected}") from None
-    if values.shape != (2,):
-        raise CheckFailed(f"success_interval returned {shown(got)} for {on}; {expected}")
-    problem = not_finite(values)
-    if problem:
-        raise CheckFailed(f"success_interval returned {fmt(values)} for {on}: {problem}; {expected}, fractions "
-                          "between 0 and 1")
+    values = finite_numbers(got, (2,), f"success_interval returned {{wrong}} for {on}; {expected}",
+                            f"success_interval returned {{shown}} for {on}; {expected}",
+                            f"success_interval returned {{values}} for {on}: {{problem}}; {expected}, fractions "
+                            "between 0 and 1")
     return float(values[0]), float(values[1])
 
 

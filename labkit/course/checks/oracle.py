@@ -14,9 +14,8 @@ from typing import Any
 import numpy as np
 
 from labkit.catalog import Instruction, Item
-from labkit.course.checks.common import (CheckFailed, ATOL, STAR, PAN, call_answer, passed, fmt, close, error_text,
+from labkit.course.checks.common import (CheckFailed, finite_numbers, ATOL, STAR, PAN, call_answer, passed, fmt, close, error_text,
                                          shown, time_limit)
-from labkit.course.checks.kinds import WrongKind, not_finite, numbers
 from labkit.env import WORKSPACE_M, ActionError, validate_action
 from labkit.kinematics import quat_to_matrix
 from labkit.oracle import APPROACH_HEIGHT_M, PRESS_DEPTH_M, STEP_NAMES, waypoint, yaw_quat
@@ -111,17 +110,10 @@ def check_waypoint(fn: Callable[[Any, int], tuple[np.ndarray, int]]) -> None:
 
 def _target(target: Any, on: str) -> np.ndarray:
     """A waypoint's target as 3 finite numbers (metres); feedback if it is not that."""
-    try:
-        values = numbers(target)
-    except WrongKind as wrong:
-        raise CheckFailed(f"waypoint's target for {on} is {wrong}; give the tip's x, y, z in metres") from None
-    if values.shape != (3,):
-        raise CheckFailed(f"waypoint's target for {on} has shape {values.shape}; give the tip's x, y, z in metres")
-    problem = not_finite(values)
-    if problem:
-        raise CheckFailed(f"waypoint's target {fmt(values)} for {on} holds {problem}; give the tip's x, y, z in "
-                          "metres")
-    return values
+    expected = "give the tip's x, y, z in metres"
+    return finite_numbers(target, (3,), f"waypoint's target for {on} is {{wrong}}; {expected}",
+                          f"waypoint's target for {on} has shape {{shape}}; {expected}",
+                          f"waypoint's target {{values}} for {on} holds {{problem}}; {expected}")
 
 
 #: Where :func:`_release` puts the tip while it asks the env about a release flag: the workspace's centre.
@@ -183,13 +175,7 @@ def check_yaw_quat(fn: Callable[[float], np.ndarray]) -> None:
 
 def _quaternion(got: Any, on: str) -> np.ndarray:
     """A yaw_quat answer as 4 finite numbers; feedback if it is not that."""
-    try:
-        values = numbers(got)
-    except WrongKind as wrong:
-        raise CheckFailed(f"yaw_quat returned {wrong} for {on}; return 4 numbers (x, y, z, w)") from None
-    if values.shape != (4,):
-        raise CheckFailed(f"yaw_quat returned shape {values.shape} for {on}; return 4 numbers (x, y, z, w)")
-    problem = not_finite(values)
-    if problem:
-        raise CheckFailed(f"yaw_quat returned {fmt(values)} for {on}: {problem}; return 4 numbers (x, y, z, w)")
-    return values
+    expected = "return 4 numbers (x, y, z, w)"
+    return finite_numbers(got, (4,), f"yaw_quat returned {{wrong}} for {on}; {expected}",
+                          f"yaw_quat returned shape {{shape}} for {on}; {expected}",
+                          f"yaw_quat returned {{values}} for {on}: {{problem}}; {expected}")
