@@ -70,7 +70,8 @@ class DemoFolderError(OSError, ValueError):
 
 
 
-def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    """A folder's JSON file (meta.json, failed.json), sorted and indented, written atomically."""
     write_text(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
 
 
@@ -249,9 +250,10 @@ def _read_failed(folder: Path, seed: int | None = None, shard: tuple[int, int] =
     return failed
 
 
-def _write_failed(folder: Path, failed: dict[int, str], seed: int) -> None:
+def write_failed(folder: Path, failed: dict[int, str], seed: int) -> None:
+    """failed.json: each dropped attempt with its episode seed and why f_eval refused it."""
     rows = [{"attempt": k, "seed": episode_seed(seed, k), "reason": failed[k]} for k in sorted(failed)]
-    _write_json_atomic(folder / FAILED_FILE, {"failed": rows})
+    write_json(folder / FAILED_FILE, {"failed": rows})
 
 
 def _episode_files(folder: Path, shard: tuple[int, int] = (0, 1)) -> dict[int, Path]:
@@ -435,7 +437,8 @@ def _in_the_way(folder: Path) -> FileExistsError | None:
     return None
 
 
-def _cannot_write(folder: Path, error: OSError) -> DemoFolderError:
+def cannot_write(folder: Path, error: OSError) -> DemoFolderError:
+    """The error for a folder the system will not let labkit write to, saying what to give instead."""
     return DemoFolderError(f"{folder}: cannot write the demonstrations there ({error.strerror or error}); "
                            "give a folder this user may write to")
 
@@ -450,4 +453,4 @@ def make_output_folder(folder: Path) -> None:
         if not os.access(folder, os.W_OK | os.X_OK):
             raise PermissionError(13, "Permission denied")
     except OSError as error:
-        raise _cannot_write(folder, error) from None
+        raise cannot_write(folder, error) from None

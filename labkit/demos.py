@@ -50,9 +50,9 @@ from labkit.demofolder import (
     MAX_SEED,
     MAX_SHARDS,
     META_FILE,
-    _cannot_write,
-    _write_failed,
-    _write_json_atomic,
+    cannot_write,
+    write_failed,
+    write_json,
     make_output_folder,
     meta_shard,
     read_folder,
@@ -158,12 +158,13 @@ def _env_kwargs(settings: dict[str, Any], task: Task) -> dict[str, Any]:
     return {**kwargs, "task": task}  # a Task is not checked again by the env (nor when a worker unpickles it)
 
 
-def _differences(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
+def settings_differences(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
+    """Each setting a folder holds that this run asks otherwise, one line each (nested keys dotted)."""
     out = []
     for key in sorted(set(old) | set(new)):
         a, b = old.get(key, "<missing>"), new.get(key, "<missing>")
         if isinstance(a, dict) and isinstance(b, dict):
-            out += _differences(a, b, f"{prefix}{key}.")
+            out += settings_differences(a, b, f"{prefix}{key}.")
         elif a != b:
             out.append(f"{prefix}{key}: folder has {a!r}, this run asks for {b!r}")
     return out
@@ -470,7 +471,7 @@ def collect(path: str | Path, n: int, seed: int = 0, workers: int = 1,
                 elif new:
                     failed[attempt] = reason
                     new_failed += 1
-                    _write_failed(folder, failed, int(seed))
+                    write_failed(folder, failed, int(seed))
                     bar.set_postfix_str(f"{len(failed)} failed")
                 if len(plan_kept) == share:
                     break  # (else the attempt budget ran out: next_attempt is the first one left undecided)
@@ -506,7 +507,7 @@ def _open_folder(folder: Path, settings: dict[str, Any], n: int,
     failed: dict[int, str] = {}
     if os.path.lexists(meta_path):
         old = read_meta(folder)
-        diffs = _differences(old["settings"], settings)
+        diffs = settings_differences(old["settings"], settings)
         if diffs:
             raise SettingsMismatchError(
                 f"{folder} was collected with other settings:\n  " + "\n  ".join(diffs)
@@ -527,9 +528,9 @@ def _open_folder(folder: Path, settings: dict[str, Any], n: int,
     if shard[1] > 1:
         meta["shard"] = list(shard)
     try:
-        _write_json_atomic(meta_path, {**meta, "complete": False})
+        write_json(meta_path, {**meta, "complete": False})
     except OSError as error:
-        raise _cannot_write(folder, error) from None
+        raise cannot_write(folder, error) from None
     return meta, episodes, failed
 
 
@@ -580,7 +581,7 @@ def _finish(folder: Path, meta: dict[str, Any], plan_kept: list[int], share: int
     complete = len(plan_kept) == share
     if complete:
         _discard_beyond(folder, plan_kept[-1], kept, failed, seed)
-        _write_json_atomic(folder / META_FILE, {**meta, "complete": True})
+        write_json(folder / META_FILE, {**meta, "complete": True})
     return complete
 
 
@@ -608,5 +609,5 @@ def _discard_beyond(folder: Path, last: int, kept: set[int], failed: dict[int, s
         if k > last:
             episode_path(folder, k).unlink(missing_ok=True)
     if any(k > last for k in failed):
-        _write_failed(folder, {k: v for k, v in failed.items() if k <= last}, seed)
+        write_failed(folder, {k: v for k, v in failed.items() if k <= last}, seed)
     _remove_stale_temporaries(folder)

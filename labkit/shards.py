@@ -27,13 +27,13 @@ from labkit.atomic import O_BINARY, atomic_write
 from labkit.demofolder import (
     META_FILE,
     FolderContents,
-    _write_failed,
-    _write_json_atomic,
+    write_failed,
+    write_json,
     collect_command,
     make_output_folder,
     read_folder,
 )
-from labkit.demos import SettingsMismatchError, _differences
+from labkit.demos import SettingsMismatchError, settings_differences
 from labkit.episodes import episode_path
 from labkit.progress import note
 
@@ -59,7 +59,7 @@ def _one_collection(contents: dict[Path, FolderContents]) -> tuple[dict[int, Fol
         raise ValueError(f"need each shard 0..{count - 1} of {count} exactly once, got {_listing(shards)}")
     first = by_index[0]
     for shard in by_index.values():
-        diffs = _differences(first.meta["settings"], shard.meta["settings"])
+        diffs = settings_differences(first.meta["settings"], shard.meta["settings"])
         if diffs:
             raise SettingsMismatchError(f"{shard.path} was collected with other settings than {first.path}:\n  "
                                         + "\n  ".join(diffs))
@@ -145,8 +145,8 @@ def merge_shards(shard_folders: list[str | Path], out: str | Path) -> Path:
             shutil.copyfileobj(data, target)
     dropped = {k: reason for shard in by_index.values() for k, reason in shard.failed.items() if k <= cut}
     if dropped:
-        _write_failed(out, dropped, seed)
-    _write_json_atomic(out / META_FILE, {"settings": by_index[0].meta["settings"], "n": n, "complete": True,
+        write_failed(out, dropped, seed)
+    write_json(out / META_FILE, {"settings": by_index[0].meta["settings"], "n": n, "complete": True,
                                          "labkit_version": __version__})  # last: only a whole merge is a dataset
     return out
 

@@ -579,7 +579,7 @@ def test_merge_advice_to_run_a_shard_further_works_when_followed(shards, tmp_pat
     collect(s0, 2 * N, seed=0, shard=(0, 2), image_size=SIZE)  # attempts 0, 2, 4, 6
     for k in (2, 4):
         (s0 / f"episode_{k:06d}.npz").unlink()
-    demofolder._write_failed(s0, {2: "f_eval = 0", 4: "f_eval = 0"}, 0)
+    demofolder.write_failed(s0, {2: "f_eval = 0", 4: "f_eval = 0"}, 0)
     edit_meta(s0, n=N)
     s1 = copy(shards[1], tmp_path / "s1")
     out = tmp_path / "out"
