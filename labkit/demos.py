@@ -42,12 +42,11 @@ from pathlib import Path
 from typing import Any
 
 from labkit import __version__
-from labkit.argcheck import is_int, shown
+from labkit.argcheck import is_int, seed_int, shown
 from labkit import episodes as ep
 from labkit import oracle as oracle_module
 from labkit.demofolder import (
     MAX_DEMOS,
-    MAX_SEED,
     MAX_SHARDS,
     META_FILE,
     cannot_write,
@@ -123,13 +122,10 @@ def collection_settings(seed: int, task: Task, env_kwargs: dict[str, Any]) -> di
     if unknown:
         raise TypeError(f"unknown env setting(s) {sorted(unknown)}; valid: n_distractors, "
                         f"{', '.join((*ENV_SETTINGS, *TASK_DEFAULTS))}")
-    if not is_int(seed) or not 0 <= seed <= MAX_SEED:
-        raise ValueError(f"seed must be an integer from 0 to 2**64 - 1, got {shown(seed)}")
+    seed_int(seed)
     env = {**ENV_DEFAULTS, **env_kwargs}
     image_size = env["image_size"]
-    if not (isinstance(image_size, (tuple, list)) and len(image_size) == 2 and all(is_int(v) for v in image_size)):
-        raise ValueError(f"image_size is (height, width), two integers from 16 to 1024, got {shown(image_size)}")
-    _check_env_settings(tuple(image_size), env["action_budget"], env["move_step_budget"], None)
+    _check_env_settings(image_size, env["action_budget"], env["move_step_budget"], None)
     settings = {
         "format_version": FORMAT_VERSION,
         "seed": int(seed),

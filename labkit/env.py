@@ -27,7 +27,7 @@ import numpy as np
 from gymnasium import spaces
 
 from labkit import catalog, tasks
-from labkit.argcheck import positive_int, seed_int
+from labkit.argcheck import is_int, positive_int, seed_int, shown
 from labkit.assets import TABLE_X_RANGE_M, TABLE_Y_RANGE_M, AssetLibrary, ShapeInfo, asset_library
 from labkit.catalog import Instruction, Item
 from labkit.kinematics import HOME_JOINTS_RAD, ROBOT_BASE_POSE, inverse_kinematics
@@ -298,10 +298,10 @@ def env_spaces(image_size: tuple[int, int]) -> tuple[spaces.Dict, spaces.Dict]:
 
 def _check_env_settings(image_size: Any, action_budget: Any, move_step_budget: Any, render_mode: Any) -> None:
     """Refuse, with what is valid, an env setting :class:`PutInEnv` cannot run with."""
-    height, width = image_size
     low, high = IMAGE_SIDE_RANGE_PX
-    if not (low <= height <= high and low <= width <= high):
-        raise ValueError(f"image_size is (height, width), each {low}..{high} pixels, got {image_size!r}")
+    if not (isinstance(image_size, (tuple, list)) and len(image_size) == 2
+            and all(is_int(side) and low <= side <= high for side in image_size)):
+        raise ValueError(f"image_size is (height, width), each {low}..{high} pixels, got {shown(image_size)}")
     if render_mode not in (None, "rgb_array"):
         raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
     for name, value in (("action_budget", action_budget), ("move_step_budget", move_step_budget)):
