@@ -88,7 +88,13 @@ def _note_device(device, recipe=None, processes: int = 1) -> None:
         from labkit.training import autocast_dtype, get_recipe
 
         autocast = autocast_dtype(get_recipe(recipe), device)
-    note(f"device: {describe(device, autocast)}" + (f", {processes} processes" if processes > 1 else ""))
+    each = ""
+    if processes > 1 and device.type == "cpu":
+        from labkit.distributed import cpu_threads
+
+        local = int(os.environ.get("LOCAL_WORLD_SIZE", str(processes)))
+        each = f", {cpu_threads(local)} thread(s) each"
+    note(f"device: {describe(device, autocast)}" + (f", {processes} processes{each}" if processes > 1 else ""))
 
 
 def _config_names() -> list[str]:

@@ -8,6 +8,11 @@ and history, and prints. A plain ``python -m labkit train`` never touches any of
 
 What differs from one process: BatchNorm normalizes each share with its own statistics (PyTorch's
 SyncBatchNorm runs on GPUs only), so losses agree closely but not bit for bit.
+
+On the CPU the processes share the machine's cores: each runs ``cores // local processes`` threads
+(:func:`cpu_threads`), whatever thread counts the environment asks for. Measured on a 2-core
+machine: two processes that each kept the notebooks' 2 MKL threads took 9 s per epoch of a tiny run
+that takes 0.7 s with one thread each.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from dataclasses import dataclass
 import torch
 import torch.distributed as dist
 
-__all__ = ["Group", "join", "leave"]
+__all__ = ["Group", "cpu_threads", "join", "leave"]
 
 
 @dataclass(frozen=True)
@@ -48,6 +53,13 @@ class Group:
         return values
 
 
+def cpu_threads(local_size: int, cores: int | None = None) -> int:
+    """Intra-op threads for one of ``local_size`` CPU training processes on this machine (at least 1)."""
+    if cores is None:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, cores // max(1, local_size))
+
+
 def join(device: torch.device, batch_size: int) -> tuple[Group, torch.device]:
     """The process group torchrun describes in the environment (WORLD_SIZE, RANK, LOCAL_RANK), joined.
 
@@ -64,6 +76,8 @@ def join(device: torch.device, batch_size: int) -> tuple[Group, torch.device]:
     if device.type == "cuda":
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
         torch.cuda.set_device(device)
+    else:  # torch.set_num_threads sets OpenMP's and MKL's counts, which the environment may set apart
+        torch.set_num_threads(cpu_threads(int(os.environ.get("LOCAL_WORLD_SIZE", str(size)))))
     if not dist.is_initialized():
         # nccl is Linux-only (no Windows or macOS build has it): gloo elsewhere, which also reduces CUDA tensors
         dist.init_process_group("nccl" if device.type == "cuda" and dist.is_nccl_available() else "gloo")

@@ -2,7 +2,9 @@
 
 Both split every batch of the recipe (the global batch stays 20) and DDP averages their gradients,
 so the loss curve follows the single-process run's; BatchNorm normalizes each half on its own
-statistics, which is the whole difference (labkit.distributed), hence a tolerance.
+statistics, which is the whole difference (labkit.distributed), hence a tolerance. The processes
+run with the environment the notebooks pin (conftest: 2 MKL threads), which each process must
+override with its share of the cores.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import pytest
 from labkit.dataset import collect_demos
 from labkit.env import PutInEnv
 from labkit.checkpoints import load_policy
+from labkit.distributed import cpu_threads
 from labkit.training import train
 
 REPO = Path(__file__).resolve().parents[1]
@@ -51,6 +54,7 @@ def test_two_processes_train_like_one_and_the_checkpoint_acts(demos, tmp_path):
     single = train("ours", demos, epochs=EPOCHS, eval_every=0, out=tmp_path / "single")
     done = torchrun(demos, tmp_path / "ddp")
     assert done.stdout.count("checkpoints:") == 1  # rank 0 alone prints
+    assert f"2 processes, {cpu_threads(2)} thread(s) each" in done.stderr
     history = json.loads((tmp_path / "ddp" / "history.json").read_text())["history"]
     assert [h["epoch"] for h in history] == list(range(1, EPOCHS + 1))
     one = np.array([h["loss"] for h in single.history])
@@ -69,6 +73,14 @@ def test_two_processes_train_like_one_and_the_checkpoint_acts(demos, tmp_path):
     again = torchrun(demos, tmp_path / "ddp")  # a finished run: resumes, trains nothing, same history
     assert json.loads((tmp_path / "ddp" / "history.json").read_text())["history"] == history
     assert again.stdout.count("checkpoints:") == 1
+
+
+def test_each_cpu_process_gets_its_share_of_the_cores():
+    assert cpu_threads(2, cores=2) == 1
+    assert cpu_threads(4, cores=2) == 1  # more processes than cores: one thread each, never zero
+    assert cpu_threads(2, cores=16) == 8
+    assert cpu_threads(1, cores=16) == 16
+    assert cpu_threads(1) >= 1
 
 
 def test_more_processes_than_a_batch_is_refused(demos, monkeypatch):
