@@ -13,13 +13,14 @@ demonstrations were collected with.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
 from labkit.argcheck import MAX_SEED, positive_int, seed_int
 from labkit.env import PutInEnv
-from labkit.oracle import waypoint
+from labkit.oracle import ACTIONS_PER_EPISODE, follows_plan, waypoint
 from labkit.rollouts import rollout  # evaluate's loop; notebooks 04, 06 and 08 call it as evaluation.rollout
 from labkit.tasks import Task, resolve_task
 
@@ -31,8 +32,12 @@ def evaluate(policy, episodes: int = 40, seed: int = 0, task: Task | None = None
              exclude_seeds: set[int] | None = None, keep_rollouts: bool = True,
              env: PutInEnv | None = None, *, n_distractors: int | tuple[int, int] | None = None,
              distractor_sampler: str | None = None, wording: str | None = None, split: str | None = None,
-             device=None) -> dict[str, Any]:
-    """Roll ``policy`` out on seeds ``seed, seed+1, …`` (skipping ``exclude_seeds``).
+             device=None, seeds: Sequence[int] | None = None) -> dict[str, Any]:
+    """Roll ``policy`` out on seeds ``seed, seed+1, …`` (skipping ``exclude_seeds``), or on exactly ``seeds``.
+
+    ``seeds``: explicit seeds, e.g. a demonstration folder's (``DemoDataset.seeds``), to ask how a
+    policy does on the scenes it was trained on; ``episodes`` is then ``len(seeds)``, and ``seed``
+    and ``exclude_seeds`` must be left at their defaults.
 
     The episodes ask what ``task`` says (a :class:`labkit.tasks.Task`; default: one random
     distractor, the template, every pair), or a task of ``n_distractors``, ``distractor_sampler``,
@@ -45,6 +50,12 @@ def evaluate(policy, episodes: int = 40, seed: int = 0, task: Task | None = None
     :func:`labkit.devices.resolve_device`; the policy is moved there, and each observation with
     it); ``None``: wherever the policy already is (a loaded checkpoint: the CPU). In fp32 on every device.
     """
+    explicit = seeds
+    if seeds is not None:
+        if seed != 0 or exclude_seeds:
+            raise ValueError("give either seeds (explicit) or seed and exclude_seeds (a range), not both")
+        seeds = [seed_int(s, "each of seeds") for s in seeds]
+        episodes = positive_int(len(seeds), "len(seeds) (episodes)")
     positive_int(episodes, "episodes")
     seed_int(seed)
     if seed + episodes + len(exclude_seeds or ()) > MAX_SEED:
@@ -59,37 +70,52 @@ def evaluate(policy, episodes: int = 40, seed: int = 0, task: Task | None = None
                             wording=wording, split=split)
         env = PutInEnv(task=task, image_size=policy_observation_size(policy))
     exclude = exclude_seeds or set()
-    seeds, s = [], seed
-    while len(seeds) < episodes:
-        if s not in exclude:
-            seeds.append(s)
-        s += 1
+    if seeds is None:
+        seeds, s = [], seed
+        while len(seeds) < episodes:
+            if s not in exclude:
+                seeds.append(s)
+            s += 1
     results = [rollout(env, policy.act, s) for s in seeds]
     if own_env:
         env.close()
     successes = sum(r.success for r in results)
     out: dict[str, Any] = {"success_rate": successes / episodes, "successes": successes, "episodes": episodes,
-                           "seed": seed, "seeds": seeds, **env.task.to_json()}
+                           "seed": seed if explicit is None else seeds[0], "seeds": seeds, **env.task.to_json()}
     if keep_rollouts:
         out["rollouts"] = results
     return out
 
 
 def target_errors(policy, episodes: int = 20, seed: int = VALIDATION_SEED, task: Task | None = None,
-                  steps: int = 4) -> np.ndarray:
-    """How far each of a policy's first ``steps`` moves lands from where the oracle would go, (episodes, steps) mm.
+                  steps: int = ACTIONS_PER_EPISODE, *,
+                  return_off_plan: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """How far each of a policy's first ``steps`` moves lands from the oracle's target, (episodes, steps) mm.
 
-    At every step the oracle's noiseless waypoint (:func:`labkit.oracle.waypoint`) is read in the
-    state the *policy* reached, and the distance is measured on the table (x, y). NaN after an
-    episode ended. The notebooks use it to show *which* move goes wrong. The episodes ask what
-    ``task`` says (default: :class:`labkit.tasks.Task`'s).
+    Move ``t`` (``oracle.STEP_NAMES[t]``) is measured against the oracle's noiseless waypoint of
+    action ``t`` (:func:`labkit.oracle.waypoint`), read in the state the *policy* reached, on the
+    table (x, y), but only while the episode still follows the oracle's plan
+    (:func:`labkit.oracle.follows_plan`: the cup holds what the script has it hold before that
+    action). From the first move made off the plan (after a missed grip, an early grip, a
+    distractor on the cup; every move past the fourth) to the episode's end, the errors are NaN: the
+    oracle's step-``t`` target is not what it would aim at there. NaN too after an episode ended.
+    So ``np.nanmedian(errors, axis=0)`` is each move's median over the episodes that reached it on
+    the plan. With ``return_off_plan``, returns ``(errors, off_plan)``: ``off_plan`` a bool array
+    of the same shape, True where a move was made off the plan (``off_plan.sum(axis=0)``: how many
+    per move). The episodes ask what ``task`` says (default: :class:`labkit.tasks.Task`'s).
     """
+    positive_int(episodes, "episodes")
+    positive_int(steps, "steps")
     env = PutInEnv(task=resolve_task(task), image_size=policy_observation_size(policy))
     errors = np.full((episodes, steps), np.nan)
+    off_plan = np.zeros((episodes, steps), dtype=bool)
     for e in range(episodes):
         obs, info = env.reset(seed=seed + e)
         history = [obs]
         for t in range(steps):
+            if not follows_plan(env, t):
+                off_plan[e, t:] = True
+                break
             target, _ = waypoint(env, t)
             action = policy.act(history, info["instruction"])
             errors[e, t] = 1000.0 * float(np.linalg.norm(np.asarray(action["pos"][:2]) - target[:2]))
@@ -98,7 +124,7 @@ def target_errors(policy, episodes: int = 20, seed: int = VALIDATION_SEED, task:
             if terminated or truncated:
                 break
     env.close()
-    return errors
+    return (errors, off_plan) if return_off_plan else errors
 
 
 def policy_observation_size(policy) -> tuple[int, int]:

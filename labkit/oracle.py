@@ -109,6 +109,29 @@ def waypoint(env: PutInEnv, step: int) -> tuple[np.ndarray, int]:
     return env.drop_point(place, pick), 1
 
 
+#: Whether the script has the named object on the cup before each of its actions (by
+#: :data:`STEP_NAMES`): not before "above the object" and "down onto it", yes before "above the
+#: container" and "into it, release".
+HOLDS_OBJECT_BEFORE = (False, False, True, True)
+
+
+def follows_plan(env: PutInEnv, step: int) -> bool:
+    """Whether ``env`` is in a state the oracle's script reaches before action ``step`` (0-based).
+
+    The script's state is what the cup holds (:data:`HOLDS_OBJECT_BEFORE`): nothing before the
+    two pick moves, the named object before the two place moves. Past the fourth action the script
+    has ended: False. Only where this holds is :func:`waypoint` (which counts actions) the target
+    the oracle would aim at in that state: after a missed grip, its "above the container" is not.
+    """
+    if step < 0:
+        raise ValueError(f"step counts actions from 0, got {step}")
+    if step >= len(HOLDS_OBJECT_BEFORE):
+        return False
+    env = env.unwrapped  # type: ignore[assignment]
+    holding = env.holding
+    return holding == env.instruction.pick if HOLDS_OBJECT_BEFORE[step] else holding is None
+
+
 def describe_action(action: dict[str, Any]) -> str:
     """One line for people: the tip target in metres, its yaw in degrees, and the release flag."""
     x, y, z = np.asarray(action["pos"], dtype=float)

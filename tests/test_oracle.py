@@ -5,7 +5,8 @@ import pytest
 
 from labkit import Oracle
 from labkit.env import PutInEnv
-from labkit.oracle import ACTIONS_PER_EPISODE, REQUIRED_SUCCESS, describe_action, run_episode, success_rate
+from labkit.oracle import (ACTIONS_PER_EPISODE, APPROACH_HEIGHT_M, PRESS_DEPTH_M, REQUIRED_SUCCESS, TABLE_TOP_Z_M,
+                           describe_action, follows_plan, run_episode, success_rate, waypoint, yaw_quat)
 
 #: Rendering does not change the physics, so small images make these checks fast.
 SMALL_IMAGES = (32, 64)
@@ -52,3 +53,32 @@ def test_oracle_refuses_other_envs():
     with pytest.raises(TypeError, match="PutInEnv"):
         Oracle(other)
     other.close()
+
+
+def _move(env, target, release=0):
+    """One straight-down action to ``target`` (the oracle's waypoints, without noise)."""
+    return env.step({"pos": np.asarray(target, np.float32), "rot": yaw_quat(0.0).astype(np.float32),
+                     "release": release})
+
+
+def test_the_plan_is_followed_by_the_oracle_and_left_by_a_missed_or_wrong_grip(env):
+    env.reset(seed=3)
+    for step in range(ACTIONS_PER_EPISODE):  # the script's own states
+        assert follows_plan(env, step), step
+        assert not follows_plan(env, (step + 2) % ACTIONS_PER_EPISODE)  # the other phase's cup state
+        _move(env, *waypoint(env, step))
+    assert not follows_plan(env, ACTIONS_PER_EPISODE)  # the script has ended
+    with pytest.raises(ValueError, match="from 0"):
+        follows_plan(env, -1)
+
+    env.reset(seed=3)  # a press that stops short of the object: no grip
+    _move(env, *waypoint(env, 0))
+    _move(env, waypoint(env, 0)[0])
+    assert env.holding is None and follows_plan(env, 1) and not follows_plan(env, 2)
+
+    env.reset(seed=3)  # a press onto a distractor: the cup holds what the script never holds
+    distractor = env.items[2]
+    _move(env, env.grasp_point(distractor) + [0.0, 0.0, APPROACH_HEIGHT_M])
+    _move(env, np.maximum(env.grasp_point(distractor) - [0.0, 0.0, PRESS_DEPTH_M], [-1.0, -1.0, TABLE_TOP_Z_M]))
+    assert env.holding == distractor
+    assert not any(follows_plan(env, step) for step in range(ACTIONS_PER_EPISODE))
