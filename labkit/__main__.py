@@ -90,6 +90,7 @@ def _note_device(device, recipe=None, processes: int = 1) -> None:
         autocast = autocast_dtype(get_recipe(recipe), device)
     each = ""
     if processes > 1 and device.type == "cpu":
+        # torch only where a command needs it: rollout and collect start without it
         from labkit.distributed import cpu_threads
 
         local = int(os.environ.get("LOCAL_WORLD_SIZE", str(processes)))
@@ -260,6 +261,9 @@ def _train(argv: list[str]) -> int:
     parser = Parser(prog="python -m labkit train",
                     description="Behavioural cloning on collected demonstrations (resumes in --out).")
     parser.add_argument("--data", required=True, help="a folder written by `python -m labkit collect`")
+    parser.add_argument("--val-data", metavar="DIR",
+                        help="held-out demonstrations (same image size, other seeds): each epoch records their "
+                             "loss, val_loss, in history.json")
     parser.add_argument("--config", required=True, choices=_config_names())
     parser.add_argument("--out", required=True,
                         help="run folder: last.pt, best.pt (with validation rollouts), history.json")
@@ -275,7 +279,7 @@ def _train(argv: list[str]) -> int:
     parser.add_argument("--seed", type=_SEED, default=0)
     _device_option(parser, "training")
     args = parser.parse_args(argv)
-    check_paths(parser, args, data=existing_folder, out=output_folder)
+    check_paths(parser, args, data=existing_folder, val_data=existing_folder, out=output_folder)
     # torch only where a command needs it: rollout and collect start without it
     from labkit.checkpoints import CheckpointError
     from labkit.training import train
@@ -290,7 +294,7 @@ def _train(argv: list[str]) -> int:
     try:  # train checks every setting (and a resumed run's) before it trains: these come before any epoch
         result = train(args.config, args.data, epochs=args.epochs, eval_every=args.eval_every,
                        eval_episodes=args.eval_episodes, seed=args.seed, out=args.out, recipe=args.recipe,
-                       device=args.device, n_distractors=args.distractors)
+                       device=args.device, n_distractors=args.distractors, val_data=args.val_data)
     except (SettingError, TaskError, CheckpointError, DemoFormatError, FileNotFoundError) as error:
         return refuse(error)
     if os.environ.get("RANK", "0") != "0":  # under torchrun only rank 0 speaks (labkit.distributed)

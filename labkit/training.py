@@ -14,7 +14,9 @@ listed in :data:`RECIPES`; ``train`` takes any of them.
 A run writes into ``out``: ``last.pt`` (weights and optimizer, every epoch,
 atomically), ``best.pt`` (the best validation success so far) and
 ``history.json``. Started again on the same folder it resumes after the last
-finished epoch.
+finished epoch. With ``val_data`` (held-out demonstrations) every epoch's history entry also
+holds ``val_loss``: the same BC loss on them, in eval mode, without gradients
+(:func:`validation_loss`), so that a run shows whether it fits or overfits its data.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ import numpy as np
 import torch
 
 from labkit import distributed
-from labkit.argcheck import non_negative_int, positive_int, seed_int
+from labkit.argcheck import SettingError, existing_folder, non_negative_int, positive_int, seed_int
 from labkit.atomic import write_text
 from labkit.dataset import DemoDataset
 from labkit.devices import PRECISION_NAMES, resolve_device
@@ -42,6 +44,7 @@ from labkit.evaluation import VALIDATION_SEED, evaluate
 from labkit.checkpoints import CheckpointError, load_policy, save_policy
 from labkit.policy import Policy, PolicyConfig, bc_loss, get_config, normalize_pos
 from labkit.progress import progress
+from labkit.rollouts import DemoFormatError
 from labkit.tasks import Task, TaskError
 
 
@@ -222,7 +225,7 @@ def trained_config(config: str | PolicyConfig, recipe: Recipe, observation_size:
 def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_every: int | None = None,
           eval_episodes: int = 40, seed: int = 0, out: str | Path | None = None, recipe: str | Recipe = DEFAULT_RECIPE,
           device: str | torch.device | None = "auto",
-          n_distractors: int | tuple[int, int] | None = None) -> TrainResult:
+          n_distractors: int | tuple[int, int] | None = None, val_data=None) -> TrainResult:
     """Behavioural cloning of ``config`` ("ours", "no_embedding", "no_stacking", …) on demonstrations ``data``.
 
     ``data``: a :class:`~labkit.dataset.DemoDataset` or its folder. ``epochs`` at least 1;
@@ -231,26 +234,32 @@ def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_e
     (:func:`labkit.devices.resolve_device`); it trains at :func:`autocast_dtype`'s precision there.
     ``out``: a folder for checkpoints and history (resumes if it holds a run of the same settings).
     Validation rollouts ask what the data's episodes asked (:func:`data_task`); ``n_distractors``
-    overrides their distractor count.
+    overrides their distractor count. ``val_data``: held-out demonstrations (a DemoDataset or its
+    folder, at the data's observation size, no episode seed shared with ``data``); each epoch's
+    history entry then holds their loss, ``val_loss`` (and ``val_pos``, ``val_rot``, ``val_release``).
 
     Every setting is checked before any training (:class:`labkit.argcheck.SettingError`,
     :class:`labkit.tasks.TaskError`, and :class:`CheckpointError` for an ``out`` that holds a run
     of other settings); nothing is written for a refused one.
     """
     eval_episodes, seed = positive_int(eval_episodes, "eval_episodes"), seed_int(seed)
-    run = _start(config, data, *resolve_schedule(recipe, epochs, eval_every), eval_episodes, seed, device, n_distractors)
+    run = _start(config, data, *resolve_schedule(recipe, epochs, eval_every), eval_episodes, seed, device, n_distractors,
+                 val_data)
     policy, group, out_dir = run.policy, run.group, Path(out) if out is not None else None
     start_epoch, history, best = 0, [], None
     if out_dir is not None and (out_dir / "last.pt").exists():
         start_epoch, history, best = _resume(out_dir / "last.pt", run.settings, policy, run.optimizer, run.schedule,
                                              run.scaler)
     language = policy.language.encode(run.ds.instructions).to(run.dev)  # frozen: every instruction encoded once
+    val_language = policy.language.encode(run.val.instructions).to(run.dev) if run.val is not None else None
     model = policy if group.size == 1 else torch.nn.parallel.DistributedDataParallel(policy)
     bar = progress(total=run.epochs, desc=f"train {policy.config.name}", initial=start_epoch, unit="epoch",
                    shown=group.main)
     for epoch in range(start_epoch + 1, run.epochs + 1):
         record = _train_epoch(model, run.optimizer, run.schedule, run.ds, language, run.recipe, epoch, seed, run.dev,
                               run.autocast, group, run.scaler)
+        if run.val is not None and group.main:
+            record.update(validation_loss(policy, run.val, run.recipe.batch_size, run.dev, run.autocast, val_language))
         if run.eval_every and (epoch % run.eval_every == 0 or epoch == run.epochs) and group.main:
             record.update(_validate(policy, eval_episodes, run.task, {int(s) for s in run.ds.seeds}, run.dev))
             if best is None or record["success_rate"] >= best:  # a tie goes to the later, more trained one
@@ -263,7 +272,8 @@ def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_e
                       run.scaler)
         group.barrier()  # the others wait while rank 0 validates and saves
         bar.update(1)
-        bar.set_postfix(loss=f"{record['loss']:.4f}", **({"success": record["success_rate"]} if "success_rate" in record else {}))
+        bar.set_postfix(loss=f"{record['loss']:.4f}", **({"val_loss": f"{record['val_loss']:.4f}"} if "val_loss" in record else {}),
+                        **({"success": record["success_rate"]} if "success_rate" in record else {}))
     bar.close()
     distributed.leave(group)
     policy.cpu().eval()
@@ -287,12 +297,14 @@ class _Run:
     settings: dict[str, Any]  # everything that decides the run (a resumed run must match it)
     autocast: torch.dtype | None  # autocast_dtype: bf16, fp16 or None (fp32)
     scaler: torch.amp.GradScaler  # enabled for fp16 only; disabled, it passes the loss and step through
+    val: Any = None  # the held-out demonstrations of val_loss, or None
 
 
 def _start(config, data, recipe: Recipe, epochs: int, eval_every: int, eval_episodes: int, seed: int,
-           device: str | torch.device | None, n_distractors) -> _Run:
+           device: str | torch.device | None, n_distractors, val_data=None) -> _Run:
     """Set a run up: the data with the config's frames, a seeded fresh policy, Adam and its cosine schedule."""
     ds = _dataset(data, (config if isinstance(config, PolicyConfig) else get_config(config)).frames)
+    val = _val_dataset(val_data, ds) if val_data is not None else None
     config = trained_config(config, recipe, ds.image_size)
     dev = resolve_device(device)
     group, dev = distributed.join(dev, recipe.batch_size)  # under torchrun: this process's rank and device
@@ -308,11 +320,66 @@ def _start(config, data, recipe: Recipe, epochs: int, eval_every: int, eval_epis
                 "n_distractors": recorded["n_distractors"], "data": _fingerprint(ds)}
     if len(recorded) > 1:  # whole, as Task.from_json reads it; a run of labkit 0.4's task records the count alone
         settings["validation_task"] = task.to_json()
+    if val is not None:  # only when given: a run without it keeps the settings (and resumes) as before
+        settings["val_data"] = _fingerprint(val)
     autocast = autocast_dtype(recipe, dev)
     settings["precision"] = PRECISION_NAMES[autocast]  # fp32 and bf16 runs are different runs: never resumed as each other
     scaler = torch.amp.GradScaler(dev.type, enabled=needs_grad_scaler(autocast))
     return _Run(recipe, epochs, eval_every, ds, dev, group, policy, optimizer, schedule, task, settings,
-                autocast, scaler)
+                autocast, scaler, val)
+
+
+def _val_dataset(val_data, ds) -> Any:
+    """The held-out demonstrations of ``val_loss``: a demo folder at ``ds``'s observation size, no seed of ``ds``'s."""
+    if not isinstance(val_data, DemoDataset):
+        val_data = existing_folder(val_data, "val_data")  # a SettingError for a missing path or a file
+    try:
+        val = _dataset(val_data, ds.frames)
+    except (FileNotFoundError, DemoFormatError) as error:  # a folder that is not demonstrations: say which argument
+        raise type(error)(f"val_data: {error}") from None
+    if tuple(val.image_size) != tuple(ds.image_size):
+        raise SettingError(f"val_data must be demonstrations at the training data's observation size "
+                           f"{ds.image_size[0]}x{ds.image_size[1]}, got {val.image_size[0]}x{val.image_size[1]} "
+                           f"in {val.path}")
+    shared = np.intersect1d(val.seeds, ds.seeds)
+    if len(shared):
+        raise SettingError(f"val_data must be held-out demonstrations (no episode seed of the training data's), "
+                           f"got {len(shared)} episode(s) that are also in the training data ({val.path}); "
+                           f"collect them with another seed")
+    return val
+
+
+def _prepared(batch: dict[str, torch.Tensor], language: torch.Tensor, dev: torch.device) -> dict[str, torch.Tensor]:
+    """A batch of ``DemoDataset.batch`` as the network and the loss take it: on ``dev``, positions in workspace units."""
+    batch = {k: v.to(dev) for k, v in batch.items()}
+    batch["language"] = language[batch["episode"]]
+    batch["pos"] = normalize_pos(batch["pos"])  # the loss compares positions in workspace units
+    return batch
+
+
+def validation_loss(policy: Policy, ds, batch_size: int, dev: torch.device, autocast: torch.dtype | None,
+                    language: torch.Tensor | None = None) -> dict[str, float]:
+    """The BC loss of ``policy`` on every transition of ``ds``: eval mode, no gradient, training's precision.
+
+    ``autocast``: the forward's dtype, as in training (None: fp32); ``language``: the encoded
+    instructions of ``ds`` (encoded here if not given). Returns ``val_loss``, ``val_pos``,
+    ``val_rot`` and ``val_release`` (means over the transitions). The policy is left in eval mode.
+    """
+    if language is None:
+        language = policy.language.encode(ds.instructions).to(dev)
+    policy.eval()
+    sums = {"loss": 0.0, "pos": 0.0, "rot": 0.0, "release": 0.0}
+    with torch.no_grad():
+        for first in range(0, len(ds), batch_size):
+            index = np.arange(first, min(first + batch_size, len(ds)))
+            batch = _prepared(ds.batch(index, image_size=policy.config.image_size), language, dev)
+            with torch.autocast(dev.type, dtype=autocast or torch.bfloat16, enabled=autocast is not None):
+                pred = policy(batch)
+            loss, terms = bc_loss({k: v.float() for k, v in pred.items()}, batch, policy.config.loss_weights)
+            share = len(index) / len(ds)
+            for k, v in zip(["loss", *terms], [loss, *terms.values()]):
+                sums[k] += v.item() * share
+    return {f"val_{k}": round(v, 6) for k, v in sums.items()}
 
 
 def _adam_options(device: torch.device) -> dict[str, Any]:
@@ -339,10 +406,7 @@ def _train_epoch(model, optimizer, schedule, ds, language: torch.Tensor, recipe:
         whole = order[first:first + recipe.batch_size]
         if len(whole) < group.size:  # a last batch too small to give each process a transition
             continue
-        batch = ds.batch(group.share(whole), image_size=policy.config.image_size)
-        batch = {k: v.to(dev) for k, v in batch.items()}
-        batch["language"] = language[batch["episode"]]
-        batch["pos"] = normalize_pos(batch["pos"])  # the loss compares positions in workspace units
+        batch = _prepared(ds.batch(group.share(whole), image_size=policy.config.image_size), language, dev)
         with torch.autocast(dev.type, dtype=autocast or torch.bfloat16, enabled=autocast is not None):
             pred = model(batch)
         loss, terms = bc_loss({k: v.float() for k, v in pred.items()}, batch, policy.config.loss_weights)
@@ -416,7 +480,7 @@ def _resume(last: Path, settings: dict[str, Any], policy: Policy, optimizer, sch
     stored = json.loads(json.dumps(extra.get("settings") or {}))
     wanted = json.loads(json.dumps(settings))
     if stored != wanted:
-        differs = sorted(k for k in wanted if wanted[k] != stored.get(k))
+        differs = sorted(k for k in set(wanted) | set(stored) if wanted.get(k) != stored.get(k))
         raise CheckpointError(f"{last} is a run with other settings ({', '.join(differs)} differ); "
                               f"use another --out folder, or delete it to start over")
     resumed = load_policy(last)
