@@ -232,9 +232,8 @@ def _cell(result: dict[str, Any] | None) -> str:
 
 def format_results(table: dict[str, Any]) -> str:
     """The generalization table as Markdown (what the README and notebook 08 show)."""
-    base = table.get("baseline", {}).get("checkpoint")
-    lines = [f"| test episodes | trained on | labkit `ours`, robust (95 % interval) | "
-             f"{'before: ' + base if base else 'baseline'} | asked for |", "|---|---|---|---|---|"]
+    lines = ["| test episodes | trained on | labkit `ours`, robust (95 % interval) | baseline | target |",
+             "|---|---|---|---|---|"]
     for r in generalization_rows(table):
         split = TRAININGS[r["training"]]["split"]
         trained = "every pair" if split == "all" else f"`{split}`"

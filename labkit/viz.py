@@ -508,9 +508,8 @@ def generalization_chart(table: Mapping) -> Figure:
     ax.set_xlabel("success on 100 held-out episodes (%), 95 % Wilson interval")
     ax.set_xlim(min(60, min(100 * r["interval"][0] for r in rows) - 5), 101)
     ax.grid(axis="x", alpha=0.3)
-    base = table.get("baseline", {}).get("checkpoint", "baseline")
     ax.legend(handles=[plt.Line2D([], [], color="C0", marker="o", linestyle="none", label="robust ours"),
-                       plt.Line2D([], [], color="C7", marker="s", fillstyle="none", linestyle="none", label=base),
-                       plt.Line2D([], [], color="C3", label="asked for")],
+                       plt.Line2D([], [], color="C7", marker="s", fillstyle="none", linestyle="none", label="baseline"),
+                       plt.Line2D([], [], color="C3", label="target")],
               frameon=False, fontsize=8, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=3)
     return _finish(fig)

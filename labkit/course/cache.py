@@ -77,6 +77,16 @@ def shown(path: Path) -> Path:
         return path
 
 
+def demos_folder(n: int = NOTEBOOK_DEMOS, seed: int = 0, image_size: tuple[int, int] = NOTEBOOK_OBSERVATION_SIZE,
+                 n_distractors: int | tuple[int, int] = DEFAULT_DISTRACTORS) -> Path:
+    """``data/cache/demos-<hash>/``: where :func:`cached_demos` keeps these demonstrations (not created here)."""
+    from labkit.demos import collection_settings  # the collection machinery only when a notebook names its demos
+
+    task = Task(n_distractors=n_distractors)
+    # everything a collection depends on, the oracle's waypoint settings included
+    return cache_folder("demos", {"n": int(n), **collection_settings(seed, task, {"image_size": tuple(image_size)})})
+
+
 def cached_demos(n: int = NOTEBOOK_DEMOS, seed: int = 0, image_size: tuple[int, int] = NOTEBOOK_OBSERVATION_SIZE,
                  n_distractors: int | tuple[int, int] = DEFAULT_DISTRACTORS, workers: int = NOTEBOOK_WORKERS):
     """The first ``n`` successful oracle demonstrations for these settings, collected once.
@@ -85,13 +95,34 @@ def cached_demos(n: int = NOTEBOOK_DEMOS, seed: int = 0, image_size: tuple[int, 
     another notebook) with the same settings only reads the files.
     """
     from labkit.dataset import collect_demos  # demos (torch) only when a notebook asks for them
-    from labkit.demos import collection_settings
 
-    task = Task(n_distractors=n_distractors)
-    # everything a collection depends on, the oracle's waypoint settings included
-    settings = {"n": int(n), **collection_settings(seed, task, {"image_size": tuple(image_size)})}
-    folder = cache_folder("demos", settings)
-    return collect_demos(shown(folder), n, seed=seed, workers=workers, task=task, image_size=tuple(image_size))
+    folder = demos_folder(n, seed, image_size, n_distractors)
+    return collect_demos(shown(folder), n, seed=seed, workers=workers, task=Task(n_distractors=n_distractors),
+                         image_size=tuple(image_size))
+
+
+def train_folder(config, demos, recipe="notebook", epochs: int | None = None, seed: int = 0,
+                 eval_every: int | None = None, eval_episodes: int = NOTEBOOK_EVAL_EPISODES,
+                 n_distractors: int = DEFAULT_DISTRACTORS, device="auto") -> Path:
+    """``data/cache/train-<hash>/``: where :func:`cached_train` keeps this run (not created here).
+
+    The arguments are :func:`cached_train`'s; ``demos`` needs only a DemoDataset's ``meta`` and ``episodes``.
+    """
+    # torch only when a notebook trains: notebooks 01-03 import this module without it
+    from labkit.policy import PolicyConfig, get_config
+    from labkit.devices import resolve_device
+    from labkit.training import precision_name, resolve_schedule
+
+    recipe, epochs, eval_every = resolve_schedule(recipe, epochs, eval_every)  # train's own defaults
+    settings = {
+        # the config's fields, not its name: a changed network is a new cache entry
+        "config": dataclasses.asdict(config if isinstance(config, PolicyConfig) else get_config(config)),
+        "recipe": dataclasses.asdict(recipe), "epochs": epochs, "seed": int(seed), "eval_every": eval_every,
+        "eval_episodes": int(eval_episodes), "n_distractors": int(n_distractors),
+        "demos": {"settings": demos.meta.get("settings"), "episodes": int(demos.episodes)},
+        "precision": precision_name(recipe, resolve_device(device)),
+    }
+    return cache_folder("train", settings)
 
 
 def cached_train(config, demos, recipe="notebook", epochs: int | None = None, seed: int = 0,
@@ -105,21 +136,10 @@ def cached_train(config, demos, recipe="notebook", epochs: int | None = None, se
     (``$LABKIT_PRECISION`` or the device's: an fp32 and a bf16 run are different runs); not the
     device itself, so a run trained on a GPU loads on a CPU. Returns the ``TrainResult``.
     """
-    # torch only when a notebook trains: notebooks 01-03 import this module without it
-    from labkit.policy import PolicyConfig, get_config
-    from labkit.devices import resolve_device
-    from labkit.training import precision_name, resolve_schedule, train
+    from labkit.training import resolve_schedule, train  # torch only when a notebook trains
 
+    folder = train_folder(config, demos, recipe, epochs, seed, eval_every, eval_episodes, n_distractors, device)
     recipe, epochs, eval_every = resolve_schedule(recipe, epochs, eval_every)  # train's own defaults
-    settings = {
-        # the config's fields, not its name: a changed network is a new cache entry
-        "config": dataclasses.asdict(config if isinstance(config, PolicyConfig) else get_config(config)),
-        "recipe": dataclasses.asdict(recipe), "epochs": epochs, "seed": int(seed), "eval_every": eval_every,
-        "eval_episodes": int(eval_episodes), "n_distractors": int(n_distractors),
-        "demos": {"settings": demos.meta.get("settings"), "episodes": int(demos.episodes)},
-        "precision": precision_name(recipe, resolve_device(device)),
-    }
-    folder = cache_folder("train", settings)
     note(f"{'loading' if (folder / 'history.json').exists() else 'training'} {shown(folder)}")
     return train(config, demos, epochs=epochs, eval_every=eval_every, eval_episodes=eval_episodes, seed=seed,
                  out=folder, recipe=recipe, n_distractors=n_distractors, device=device)

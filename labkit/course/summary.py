@@ -1,0 +1,108 @@
+"""What the course taught, notebook by notebook, each lesson beside the number the student's own run gave.
+
+Why: notebook 08 closes the course with that table, and its numbers must come from the student's
+runs, not from prose. They are already on disk: the notebooks' cache (:mod:`labkit.course.cache`:
+notebook 04's demonstrations, the runs of notebooks 04 and 05) and the experiments' results
+(``data/results/``, which notebooks 07 and 08 read). This module only reads them, for the
+notebooks' own settings; it never collects or trains, and a lesson whose result is not on disk
+says :data:`NOT_RUN`.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+from labkit import catalog
+from labkit.course import cache
+from labkit.demofolder import read_folder
+from labkit.rollouts import ACTIONS_PER_EPISODE
+from labkit.stats import success_interval
+
+#: What a lesson's result says when its run is not on disk yet.
+NOT_RUN = "not run yet"
+
+
+def _history(folder: Path) -> dict[str, Any] | None:
+    """A finished, validated cached run's history.json (None: not in the cache, unfinished or never validated)."""
+    try:
+        run = json.loads((folder / "history.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    history = run.get("history") or []
+    done = history and history[-1].get("epoch") == run["settings"]["epochs"] and "success_rate" in history[-1]
+    return run if done else None
+
+
+def _wins(run: dict[str, Any]) -> str:
+    episodes = run["settings"]["eval_episodes"]
+    return f"{round(run['history'][-1]['success_rate'] * episodes)}/{episodes}"
+
+
+def course_summary(n_demos: int = cache.NOTEBOOK_DEMOS,
+                   image_size: tuple[int, int] = cache.NOTEBOOK_OBSERVATION_SIZE) -> list[tuple[str, str, str]]:
+    """Each notebook's lesson as ``(notebook, lesson, result)``; ``result`` is this student's, or :data:`NOT_RUN`.
+
+    Read, never computed: notebook 04's cached demonstrations (``cached_demos(n_demos,
+    image_size=image_size)``), the cached runs ``cached_train(name, demos)`` of notebooks 04 and 05
+    with the notebooks' defaults, and ``data/results/table2.json`` and ``generalization.json``.
+    """
+    # torch only when the table is asked for: the cache's runs are named by their precision
+    from labkit.experiment import load_table, results_path
+    from labkit.generalization import generalization_rows, load_results
+    from labkit.training import DEFAULT_RECIPE
+
+    folder = cache.demos_folder(n_demos, image_size=image_size)
+    demos = read_folder(folder, identities=False) if (folder / "meta.json").exists() else None
+    if demos is not None and not demos.meta["complete"]:
+        demos = None
+    runs: dict[str, dict[str, Any] | None] = dict.fromkeys(("ours", "no_embedding", "no_stacking"))
+    if demos is not None:
+        dataset = SimpleNamespace(meta=demos.meta, episodes=len(demos.episodes))  # what the run's hash reads
+        runs = {name: _history(cache.train_folder(name, dataset)) for name in runs}
+    kept, failed = (len(demos.episodes), len(demos.failed)) if demos is not None else (0, 0)
+    ours = runs["ours"]
+
+    def both(other: str) -> str:
+        if ours is None or runs[other] is None:
+            return NOT_RUN
+        return f"ours {_wins(ours)} fresh episodes, {other} {_wins(runs[other])}"
+
+    results = cache.data_dir() / "results"
+    table2 = results_path(results, DEFAULT_RECIPE)
+    table2_rows = load_table(table2)["rows"] if table2.exists() else {}
+    if {"ours", "paper"} <= set(table2_rows):
+        row, paper = table2_rows["ours"], table2_rows["paper"]
+        low, high = success_interval(row["test_successes"], row["test_episodes"])
+        experiment = (f"ours {row['test_successes']}/{row['test_episodes']} held-out test episodes "
+                      f"({low:.0%}-{high:.0%}), the paper's network {paper['test_successes']}/{paper['test_episodes']}")
+    else:
+        experiment = NOT_RUN
+    robust = results / "generalization.json"
+    rows = generalization_rows(load_results(robust)) if robust.exists() else []
+    if rows:
+        worst = min(rows, key=lambda r: r["successes"] / r["episodes"])
+        generalization = f"the robust policy's lowest row, {worst['label']}: {worst['successes']}/{worst['episodes']}"
+    else:
+        generalization = NOT_RUN
+    config = ours["settings"]["config"] if ours is not None else None
+    return [
+        ("01", "a seeded scene, a suction tip to move, and the success test f_eval",
+         f"{len(catalog.ITEMS)} catalog items, each with its own semantic id"),
+        ("02", f"the oracle: a scripted expert of {ACTIONS_PER_EPISODE} waypoints, with a little noise",
+         f"succeeded in {kept} of {kept + failed} attempts of notebook 04's collection"
+         if demos is not None else NOT_RUN),
+        ("03", "Algorithm 1: keep only the attempts f_eval accepts",
+         f"{kept} demonstrations, {kept * ACTIONS_PER_EPISODE} transitions, {failed} failed attempts dropped"
+         if demos is not None else NOT_RUN),
+        ("04", "the masks' ids as learned channels beside the image (the aligned input)", both("no_embedding")),
+        ("05", "frame stacking: older frames show what the arm hides now", both("no_stacking")),
+        ("06", "a frozen language model reads the instruction; keypoints find the items it names",
+         f"{config['language_dim']} numbers per instruction, {config['keypoints']} keypoints per view"
+         if config else NOT_RUN),
+        ("07", "a success rate needs its interval, and a chosen checkpoint needs fresh test episodes", experiment),
+        ("08", "training data with crowds, look-alikes and other words; tests on what training never asked",
+         generalization),
+    ]
