@@ -83,8 +83,11 @@ def course_summary(n_demos: int = cache.NOTEBOOK_DEMOS,
     robust = results / "generalization.json"
     rows = generalization_rows(load_results(robust)) if robust.exists() else []
     if rows:
-        worst = min(rows, key=lambda r: r["successes"] / r["episodes"])
-        generalization = f"the robust policy's lowest row, {worst['label']}: {worst['successes']}/{worst['episodes']}"
+        robust_rows = [r for r in rows if r["training"] == "robust"] or rows  # the pairs and items runs are other policies
+        lowest = min(r["successes"] / r["episodes"] for r in robust_rows)
+        worst = [r for r in robust_rows if r["successes"] / r["episodes"] == lowest]  # ties named together
+        generalization = (f"the robust policy's lowest {'row' if len(worst) == 1 else 'rows'}, "
+                          f"{' and '.join(r['label'] for r in worst)}: {worst[0]['successes']}/{worst[0]['episodes']}")
     else:
         generalization = NOT_RUN
     config = ours["settings"]["config"] if ours is not None else None
