@@ -7,6 +7,7 @@ Commands:
 * ``train``: behavioural cloning of a configuration on collected demonstrations (resumes);
 * ``evaluate``: a checkpoint's success rate on seeded episodes (distractors, look-alikes, wordings);
 * ``experiment``: ``table2`` (the paper's Table 2) or ``generalization`` (notebook 08's table);
+* ``challenge``: a submitted checkpoint graded on an instructor's held-out suite (Gradescope's results JSON);
 * ``bench``: speed figures (env, demos, train);
 * ``notebooks``: the student copies from solutions/, optionally executed.
 
@@ -254,6 +255,13 @@ def _notebooks(argv: list[str]) -> int:
     return coursekit.main(argv)
 
 
+def _challenge(argv: list[str]) -> int:
+    # torch only where a command needs it: rollout and collect start without it
+    from labkit import challenge
+
+    return challenge.main(argv)
+
+
 def _train(argv: list[str]) -> int:
     # torch only where a command needs it: rollout and collect start without it
     from labkit.training import DEFAULT_RECIPE
@@ -412,7 +420,7 @@ def _experiment(argv: list[str]) -> int:
 
 COMMANDS = {
     "rollout": _rollout, "collect": _collect, "train": _train, "evaluate": _evaluate,
-    "bench": _bench, "notebooks": _notebooks, "experiment": _experiment,
+    "bench": _bench, "notebooks": _notebooks, "experiment": _experiment, "challenge": _challenge,
 }
 
 
