@@ -13,6 +13,7 @@ import labkit.training as training
 from labkit.__main__ import main
 from labkit.devices import AUTO_PICKS, available_devices, describe, resolve_device
 from labkit.training import RECIPES, autocast_dtype, needs_grad_scaler
+from interruptions import crash_after_first_save  # tests/interruptions.py
 
 SHIPPED = Path(__file__).resolve().parents[1] / "data" / "checkpoints" / "ours.pt"
 
@@ -160,21 +161,10 @@ def test_the_grad_scaler_steps_and_resumes_its_scale(demos, tmp_path, monkeypatc
         return real_epoch(*args, **kwargs)
 
     monkeypatch.setattr(training, "_train_epoch", spying_epoch)
-    real_save = training._save_run
-
-    class Crash(Exception):
-        pass
-
-    def save_then_crash(*args, **kwargs):
-        real_save(*args, **kwargs)
-        raise Crash  # the run dies right after epoch 1 was saved
-
-    monkeypatch.setattr(training, "_save_run", save_then_crash)
-    with pytest.raises(Crash):
+    with crash_after_first_save(monkeypatch):
         training.train("no_stacking", demos, recipe=tiny, out=tmp_path / "run", device="cpu")
     extra = torch.load(tmp_path / "run" / "last.pt", weights_only=True)["extra"]
     assert extra["epoch"] == 1 and extra["scaler"]["scale"] == 2.0 ** 16  # no overflow: the first scale
-    monkeypatch.setattr(training, "_save_run", real_save)
     result = training.train("no_stacking", demos, recipe=tiny, out=tmp_path / "run", device="cpu")
     assert seen == [True, True]
     assert [h["epoch"] for h in result.history] == [1, 2] and result.history[1]["loss"] < result.history[0]["loss"]

@@ -25,6 +25,7 @@ from labkit.demofolder import collect_command
 from labkit.demos import SettingsMismatchError, collect
 from labkit.evaluation import as_json, evaluate
 from labkit.tasks import Task
+from interruptions import crash_after_first_save  # tests/interruptions.py
 
 SIZE = (16, 32)
 SEED = 3
@@ -140,19 +141,8 @@ def test_a_run_of_the_old_layout_resumes_from_its_last_pt(name, folders, tmp_pat
     monkeypatch.setenv(training.PRECISION_ENV, "fp32")
     data, run = folders[name][0], tmp_path / "run"
 
-    class Crash(Exception):
-        pass
-
-    real_save = training._save_run
-
-    def save_then_crash(*args, **kwargs):
-        real_save(*args, **kwargs)
-        raise Crash  # the run dies right after epoch 1 was saved
-
-    monkeypatch.setattr(training, "_save_run", save_then_crash)
-    with pytest.raises(Crash):
+    with crash_after_first_save(monkeypatch):
         training.train("no_stacking", data, recipe=TINY, out=run, n_distractors=override)
-    monkeypatch.setattr(training, "_save_run", real_save)
 
     history = json.loads((run / "history.json").read_text())
     kept = {k: v for k, v in history["settings"].items() if k not in ("config", "recipe", "data")}

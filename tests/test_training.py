@@ -10,6 +10,7 @@ from labkit.evaluation import evaluate, summary_line
 from labkit.rollouts import Rollout
 from labkit.checkpoints import CheckpointError, load_policy
 from labkit.training import Recipe, train
+from interruptions import crash_after_first_save  # tests/interruptions.py
 
 TINY = Recipe("tiny", epochs=3, image_size=(16, 32), eval_every=0, batch_size=4)
 
@@ -33,28 +34,8 @@ def test_training_fits_the_demonstrations(demos):
 def test_interrupted_run_resumes_to_the_same_weights(demos, tmp_path, monkeypatch):
     whole = train("no_stacking", demos, recipe=TINY, out=tmp_path / "whole")
 
-    import labkit.training as training
-
-    real_progress = training.progress
-
-    class Crash(Exception):
-        pass
-
-    def crashing_progress(*args, **kwargs):
-        bar = real_progress(*args, **kwargs)
-        update = bar.update
-
-        def update_then_crash(n=1):
-            update(n)
-            raise Crash  # the run dies right after epoch 1 was saved
-
-        bar.update = update_then_crash
-        return bar
-
-    monkeypatch.setattr(training, "progress", crashing_progress)
-    with pytest.raises(Crash):
+    with crash_after_first_save(monkeypatch):
         train("no_stacking", demos, recipe=TINY, out=tmp_path / "cut")
-    monkeypatch.setattr(training, "progress", real_progress)
     interrupted = torch.load(tmp_path / "cut" / "last.pt", weights_only=True)["extra"]
     assert interrupted["epoch"] == 1 and "optimizer" in interrupted  # what a resume needs
     resumed = train("no_stacking", demos, recipe=TINY, out=tmp_path / "cut")

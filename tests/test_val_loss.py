@@ -13,7 +13,9 @@ from labkit.checkpoints import CheckpointError
 from labkit.dataset import DemoDataset
 from labkit.evaluation import evaluate
 from labkit.rollouts import DemoFormatError
+from labkit.env import WORKSPACE_M
 from labkit.training import Recipe, autocast_dtype, train, validation_loss
+from interruptions import crash_after_first_save  # tests/interruptions.py
 
 TINY = Recipe("tiny", epochs=3, image_size=(16, 32), eval_every=0, batch_size=4)
 
@@ -61,29 +63,9 @@ def test_val_loss_is_recorded_every_epoch_and_leaves_training_alone(demos, val_d
 
 
 def test_a_run_with_val_data_resumes_with_it(demos, val_demos, tmp_path, monkeypatch):
-    import labkit.training as training
-
-    real_progress = training.progress
-
-    class Crash(Exception):
-        pass
-
-    def crashing_progress(*args, **kwargs):
-        bar = real_progress(*args, **kwargs)
-        update = bar.update
-
-        def update_then_crash(n=1):
-            update(n)
-            raise Crash  # the run dies right after epoch 1 was saved
-
-        bar.update = update_then_crash
-        return bar
-
     whole = train("paper", demos, recipe=TINY, out=tmp_path / "whole", val_data=val_demos)
-    monkeypatch.setattr(training, "progress", crashing_progress)
-    with pytest.raises(Crash):
+    with crash_after_first_save(monkeypatch):
         train("paper", demos, recipe=TINY, out=tmp_path / "cut", val_data=val_demos)
-    monkeypatch.setattr(training, "progress", real_progress)
     resumed = train("paper", demos, recipe=TINY, out=tmp_path / "cut", val_data=val_demos)
     assert [h["epoch"] for h in resumed.history] == [1, 2, 3]
     assert [h["val_loss"] for h in resumed.history] == pytest.approx([h["val_loss"] for h in whole.history], abs=1e-6)
@@ -170,3 +152,30 @@ def test_evaluate_on_explicit_seeds_replays_the_demonstrations_scenes(demos):
         evaluate(policy, seeds=[])
     with pytest.raises(ValueError, match="each of seeds must be an integer from 0 to 2\\*\\*64 - 1, got -1"):
         evaluate(policy, seeds=[-1])
+
+
+def test_training_forward_and_act_agree_on_the_demonstrations(demos):
+    """What training fits is what acting computes: the same frames, in the same order, resized and normalised alike.
+
+    For every move of a demonstration, the network's output on the training batch (DemoDataset.batch
+    at the network's size, the instruction's vector by episode, as train feeds it) and ``act`` on the
+    episode's observations so far give the same action (eval mode, fp32).
+    """
+    from labkit.policy import Policy, denormalize_pos
+    from labkit.training import trained_config
+
+    torch.manual_seed(0)
+    ds = DemoDataset(demos, frames=4)
+    policy = Policy(trained_config("paper", TINY, ds.image_size)).eval()  # the network sees 16x32 of the 32x64 data
+    language = policy.language.encode(ds.instructions)
+    for episode in range(ds.episodes):
+        batch = ds.batch(np.arange(4 * episode, 4 * episode + 4), image_size=policy.config.image_size)
+        batch["language"] = language[batch["episode"]]
+        with torch.no_grad():
+            out = policy(batch)
+        observations, _ = ds.episode(episode)
+        for step in range(4):
+            action = policy.act(observations[:step + 1], ds.instructions[episode])
+            trained = denormalize_pos(out["pos"][step]).numpy()
+            assert np.allclose(action["pos"], np.clip(trained, WORKSPACE_M[:, 0], WORKSPACE_M[:, 1]), atol=1e-5), (episode, step)
+            assert action["release"] == int(out["release"][step] > 0.5)
