@@ -14,19 +14,9 @@ from labkit.dataset import DemoDataset
 from labkit.evaluation import evaluate
 from labkit.rollouts import DemoFormatError
 from labkit.env import WORKSPACE_M
-from labkit.training import Recipe, autocast_dtype, train, validation_loss
+from labkit.training import autocast_dtype, train, validation_loss
 from interruptions import crash_after_first_save  # tests/interruptions.py
-
-TINY = Recipe("tiny", epochs=3, image_size=(16, 32), eval_every=0, batch_size=4)
-
-
-@pytest.fixture(scope="module")
-def demos(tmp_path_factory):
-    from labkit.dataset import collect_demos
-
-    folder = tmp_path_factory.mktemp("demos")
-    collect_demos(folder, 3, seed=0, workers=1, image_size=(32, 64))
-    return folder
+from test_training import TINY, demos  # noqa: F401 - the tiny recipe and its demonstrations fixture
 
 
 @pytest.fixture(scope="module")
