@@ -7,9 +7,10 @@ loss on 100 held-out demonstrations, ``train --val-data``), the validation succe
 held-out test success on Table 2's test seeds (demo seeds excluded, as ``run_table2`` does) with its
 95 % Wilson interval, the success on 100 of the run's own training scenes (the demonstrations'
 seeds), the loss on the training demonstrations in eval mode (what ``act`` computes: BatchNorm's
-running statistics, not the batch's) and the compute time. Every run trains through the CLI
-(``python -m labkit train``) into ``runs/paper_network/<run>``, so an interrupted study resumes
-from ``last.pt``; runs already in the results file with the same settings are kept. It writes
+running statistics, not the batch's), how far each of the four moves lands from the oracle's on the
+demonstrations' own observations (open loop, in mm on the table) and the compute time. Every run
+trains through the CLI (``python -m labkit train``) into ``runs/paper_network/<run>``, so an
+interrupted study resumes from ``last.pt``; runs already in the results file with the same settings are kept. It writes
 ``data/results/paper_network.json`` (atomically) and prints a table:
 
     python benchmarks/paper_network.py                       # every run
@@ -37,6 +38,7 @@ from labkit.dataset import DemoDataset, collect_demos
 from labkit.devices import resolve_device
 from labkit.evaluation import evaluate
 from labkit.experiment import TEST_SEED, device_name
+from labkit.policy import Policy, denormalize_pos
 from labkit.stats import success_interval
 from labkit.training import autocast_dtype, data_task, get_recipe, validation_loss
 
@@ -55,6 +57,10 @@ EVAL_EPISODES = 40
 DEFAULT_LONG_EPOCHS = 32
 LONG_EVAL_EVERY = 8
 S_PER_MIN = 60.0
+MM_PER_M = 1000.0
+#: Demonstrations the open-loop errors are measured on (each set's first ones), and their batch.
+OPEN_LOOP_EPISODES = 100
+OPEN_LOOP_BATCH = 20
 
 
 def run_plan(long_epochs: int) -> dict[str, dict[str, Any]]:
@@ -117,6 +123,28 @@ def study_run(name: str, plan: dict[str, Any], train_ds: DemoDataset) -> dict[st
     }
 
 
+def open_loop_errors_mm(policy: Policy, ds: DemoDataset, episodes: int = OPEN_LOOP_EPISODES) -> dict[str, Any]:
+    """Median and 90th-percentile x-y distance (mm) of each move from the oracle's, on the demos' own observations.
+
+    In eval mode and fp32, as ``act`` runs: move 0 goes above the object, 1 onto it, 2 above the
+    container, 3 into it. Moves 0 and 2 must find an item in the images; 1 and 3 can follow the arm.
+    """
+    ds = ds.with_frames(policy.config.frames)
+    policy.eval()
+    language = policy.language.encode(ds.instructions)
+    index = np.arange(min(episodes, ds.episodes) * 4)
+    predicted = []
+    with torch.no_grad():
+        for first in range(0, len(index), OPEN_LOOP_BATCH):
+            batch = ds.batch(index[first:first + OPEN_LOOP_BATCH], image_size=policy.config.image_size)
+            batch["language"] = language[batch["episode"]]
+            predicted.append(denormalize_pos(policy(batch)["pos"]).numpy())
+    error = MM_PER_M * np.linalg.norm((np.concatenate(predicted) - ds.actions["action_pos"][index])[:, :2], axis=1)
+    by_move = error.reshape(-1, 4).astype(np.float64)  # rounded as float64: 34.9, not 34.900001525878906
+    return {"median": np.median(by_move, axis=0).round(1).tolist(),
+            "p90": np.percentile(by_move, 90, axis=0).round(1).tolist(), "episodes": len(by_move)}
+
+
 def load_results() -> dict[str, Any]:
     """The results file so far, or an empty one."""
     if not RESULTS.exists():
@@ -130,7 +158,7 @@ def load_results() -> dict[str, Any]:
 def print_table(table: dict[str, Any]) -> None:
     """Run, epochs, final losses, train-scene and held-out success, compute."""
     print(f"{'run':<11} {'epochs':>6} {'train loss':>10} {'val loss':>9} {'eval-mode':>9} {'own scenes':>14} "
-          f"{'held-out (95 %)':>22} {'min':>5}")
+          f"{'held-out (95 %)':>22} {'min':>5}  move 0 mm: train/val demos")
     for name, run in table["runs"].items():
         own, test = run["train_scenes"], run["test"]
         low, high = test["interval_95"]
@@ -138,7 +166,13 @@ def print_table(table: dict[str, Any]) -> None:
               f"{run['train_loss_eval_mode']['train_eval_loss']:>9.4f} "
               f"{own['successes']:>4}/{own['episodes']:<3} ({own['interval_95'][0]:.0%}-{own['interval_95'][1]:.0%}) "
               f"{test['successes']:>4}/{test['episodes']:<3} {test['rate']:>4.0%} ({low:.0%}-{high:.0%}) "
-              f"{run['compute_min']:>5}")
+              f"{run['compute_min']:>5}  {_move0(run, 'train_demos')}/{_move0(run, 'val_demos')}")
+
+
+def _move0(run: dict[str, Any], demos: str) -> str:
+    """The median open-loop error of the first move on ``demos`` (mm), or "-" before it is measured."""
+    errors = run.get("open_loop_xy_error_mm", {}).get(demos)
+    return "-" if errors is None else f"{errors['median'][0]:.0f}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -161,6 +195,12 @@ def main(argv: list[str] | None = None) -> int:
             continue
         table["runs"][name] = study_run(name, plans[name], train_ds)
         write_text(RESULTS, json.dumps(table, indent=1) + "\n")
+    for name, run in table["runs"].items():  # cheap (forward passes only): filled in where a run lacks it
+        if "open_loop_xy_error_mm" not in run:
+            policy = load_policy(RUNS / name / run["checkpoint"])
+            run["open_loop_xy_error_mm"] = {"train_demos": open_loop_errors_mm(policy, train_ds),
+                                            "val_demos": open_loop_errors_mm(policy, val_ds)}
+            write_text(RESULTS, json.dumps(table, indent=1) + "\n")
     print_table(table)
     return 0
 

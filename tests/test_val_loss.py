@@ -11,9 +11,9 @@ import torch
 from labkit.argcheck import SettingError
 from labkit.checkpoints import CheckpointError
 from labkit.dataset import DemoDataset
+from labkit.env import WORKSPACE_M
 from labkit.evaluation import evaluate
 from labkit.rollouts import DemoFormatError
-from labkit.env import WORKSPACE_M
 from labkit.training import autocast_dtype, train, validation_loss
 from interruptions import crash_after_first_save  # tests/interruptions.py
 from test_training import TINY, demos  # noqa: F401 - the tiny recipe and its demonstrations fixture
