@@ -38,7 +38,7 @@ import hashlib
 import json
 import math
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -57,7 +57,7 @@ from labkit.demos import max_workers
 from labkit.devices import resolve_device
 from labkit.env import DOWN_QUAT_XYZW, WORKSPACE_M, PutInEnv
 from labkit.evaluation import evaluate
-from labkit.oracle import ACTIONS_PER_EPISODE, STEP_NAMES, waypoint
+from labkit.oracle import ACTIONS_PER_EPISODE, APPROACH_HEIGHT_M, STEP_NAMES, waypoint
 from labkit.policy import get_config
 from labkit.progress import note
 from labkit.rollouts import (ACTION_KEYS, OBS_KEYS, OBSERVATIONS_PER_EPISODE, DemoFormatError, Rollout, step_arrays,
@@ -66,9 +66,10 @@ from labkit.stats import success_interval
 from labkit.tasks import DEFAULT_DISTRACTORS, Task
 from labkit.training import Recipe, TrainResult, get_recipe, precision_name, train, trained_config
 
-__all__ = ["AggregatedDataset", "CLI_SCALE", "DAGGER_ACTION_BUDGET", "DaggerSettingsError", "LearnerEpisode",
-           "NOTEBOOK_SCALE", "SCALES", "Scale", "check_run", "compare", "dagger_env", "default_results", "expert_action", "expert_step", "expert_waypoint",
-           "first_grasp_missed", "format_results", "learner_rollout", "load_results", "recovery"]
+__all__ = ["AggregatedDataset", "CLI_SCALE", "DAGGER_ACTION_BUDGET", "DaggerSettingsError", "LearnerEpisode", "MissedGrip",
+           "NOTEBOOK_SCALE", "SCALES", "Scale", "check_run", "compare", "conclusion", "dagger_env", "dagger_loop", "default_results", "expert_action", "expert_step", "expert_waypoint",
+           "first_grasp_missed", "format_results", "hovering_near", "learner_rollout", "load_results", "moves_by_step", "off_plan_share",
+           "oracle_moves_by_step", "policy_folder", "recovery", "round_episodes"]
 
 # --------------------------------------------------------------------------- constants
 
@@ -84,6 +85,9 @@ PUT_DOWN = len(STEP_NAMES)
 EXPERT_STEP_NAMES = (*STEP_NAMES, "put the wrong item down")
 #: Height (metres) above the table at which a wrongly gripped item is released (it drops that far).
 PUT_DOWN_CLEARANCE_M = 0.02
+#: Heights (metres) above a grasp or drop point between which the tip counts as hovering there,
+#: ready to descend (:func:`expert_step`): half and one and a half times the oracle's approach height.
+HOVER_BAND_M = (APPROACH_HEIGHT_M / 2, 1.5 * APPROACH_HEIGHT_M)
 #: Base seed of the learner episodes; round r's episode k uses ROLLOUT_SEED + r * ROUND_SEED_STRIDE + k.
 ROLLOUT_SEED = 4_000_000
 #: Seeds per round: the most learner episodes (and so expert labels) one round may use.
@@ -109,6 +113,10 @@ EPISODE_NAME = "episode_{:06d}.npz"
 #: Arrays a learner episode file holds beside a saved rollout's (:data:`labkit.rollouts.ROLLOUT_ARRAYS`).
 LEARNER_ARRAYS = ("label_pos", "label_rot", "label_release", "expert_acted", "labelled", "round", "beta",
                   "action_budget", "seconds")
+#: The array of each state's expert move (:func:`expert_step`), kept beside the labels; a file without it
+#: (one written before the moves were kept) reads as moves not recorded, :data:`MOVE_NOT_RECORDED`.
+MOVES_ARRAY = "expert_move"
+MOVE_NOT_RECORDED = -1
 
 
 class DaggerSettingsError(ValueError):
@@ -123,14 +131,33 @@ def _over(tip: np.ndarray, point: np.ndarray, radius_m: float) -> bool:
     return bool(np.hypot(*(np.asarray(tip) - np.asarray(point))[:2]) < radius_m)
 
 
+def hovering_near(tip: Sequence[float], point: Sequence[float]) -> bool:
+    """Whether the tip hovers where the descent onto ``point`` can start: :data:`HOVER_BAND_M` above it,
+    and no farther aside (on the table) than it is above, so that the straight move down is steeper than 45°."""
+    tip, point = np.asarray(tip), np.asarray(point)
+    above_m = float(tip[2] - point[2])
+    aside_m = float(np.hypot(*(tip - point)[:2]))
+    return HOVER_BAND_M[0] <= above_m <= HOVER_BAND_M[1] and aside_m <= above_m
+
+
+def _ready_to_descend(tip: np.ndarray, point: np.ndarray, radius_m: float) -> bool:
+    """Over ``point`` (:func:`_over`), or hovering near it (:func:`hovering_near`)."""
+    return _over(tip, point, radius_m) or hovering_near(tip, point)
+
+
 def expert_step(env: PutInEnv) -> int:
     """Which move the expert makes in the env's current state: an index of :data:`EXPERT_STEP_NAMES`.
 
-    Read from the state, never from a count of actions: the cup empty, go above the object, or down
-    onto it once the tip is over it (closer, on the table, than the object's footprint radius); the
-    cup holding the object, go above the container, or into it once the tip is over it; the cup
-    holding anything else, put it down (:data:`PUT_DOWN`). After a missed grip the cup is empty and
-    the answer is the grasp again: what a learner needs to be told to recover.
+    Read from the state, never from a count of actions. The cup empty: down onto the object once the
+    tip is ready to descend onto it, else above it. The cup holding the object: into the container
+    once the tip is ready to descend into it, else above it. The cup holding anything else: put it
+    down (:data:`PUT_DOWN`). *Ready to descend* is over the point (closer, on the table, than the
+    item's footprint radius), as on every state of the oracle's own episodes, or hovering near it
+    (:func:`hovering_near`): a learner that stopped a few centimetres off at the approach height is
+    told to go down onto the right point, the correction and the plan's next move in one action,
+    instead of to hover again (a label that looks like the demonstrations' "down onto it" state but
+    says the opposite). After a missed grip the cup is empty and the tip low: the grasp again if it
+    is still over the object, else above it.
     """
     env = env.unwrapped  # type: ignore[assignment]
     if not isinstance(env, PutInEnv):
@@ -141,8 +168,8 @@ def expert_step(env: PutInEnv) -> int:
     if held is not None and held != pick:
         return PUT_DOWN
     if held == pick:
-        return 3 if _over(tip, env.drop_point(place, pick), env.shape_info(place).radius_m) else 2
-    return 1 if _over(tip, env.grasp_point(pick), env.shape_info(pick).radius_m) else 0
+        return 3 if _ready_to_descend(tip, env.drop_point(place, pick), env.shape_info(place).radius_m) else 2
+    return 1 if _ready_to_descend(tip, env.grasp_point(pick), env.shape_info(pick).radius_m) else 0
 
 
 def expert_waypoint(env: PutInEnv) -> tuple[np.ndarray, int]:
@@ -186,13 +213,61 @@ def first_grasp_missed(rollout: Rollout) -> bool:
 def recovery(rollouts: Sequence[Rollout]) -> dict[str, Any]:
     """Of the rollouts whose first grasp missed (:func:`first_grasp_missed`), how many still succeeded.
 
-    ``{"missed", "recovered", "rate" (None when none missed), "interval" (Wilson 95 %, or None)}``.
+    ``{"missed", "recovered", "rate" (None when none missed), "interval" (Wilson 95 %, or None),
+    "recovered_seeds"}``: the seeds of the recoveries, to roll one out again and watch it.
     """
     missed = [r for r in rollouts if first_grasp_missed(r)]
-    recovered = sum(bool(r.success) for r in missed)
-    return {"missed": len(missed), "recovered": recovered,
-            "rate": recovered / len(missed) if missed else None,
-            "interval": list(success_interval(recovered, len(missed))) if missed else None}
+    recovered = [int(r.seed) for r in missed if r.success]
+    return {"missed": len(missed), "recovered": len(recovered),
+            "rate": len(recovered) / len(missed) if missed else None,
+            "interval": list(success_interval(len(recovered), len(missed))) if missed else None,
+            "recovered_seeds": recovered}
+
+
+# --------------------------------------------------------------------------- covariate shift
+
+
+def moves_by_step(episodes: Sequence[LearnerEpisode], steps: int = DAGGER_ACTION_BUDGET) -> np.ndarray:
+    """How often the expert's answer in a labelled state was each move, by the action's index in its episode.
+
+    ``counts[t, m]``: the labelled states at action ``t`` (``0 … steps - 1``) where :func:`expert_step`
+    said move ``m`` (:data:`EXPERT_STEP_NAMES`). The oracle's demonstrations fill only the diagonal
+    of its first four rows (:func:`oracle_moves_by_step`): every state off it is one no
+    demonstration shows, the covariate shift DAgger labels.
+    """
+    counts = np.zeros((positive_int(steps, "steps"), len(EXPERT_STEP_NAMES)), np.int64)
+    for k, ep in enumerate(episodes):
+        if not isinstance(ep, LearnerEpisode):
+            raise TypeError(f"episode {k} is a {type(ep).__name__}, not a LearnerEpisode")
+        for t, move in enumerate(ep.moves[:ep.labelled]):
+            if move == MOVE_NOT_RECORDED:
+                raise ValueError(f"episode {k} (seed {ep.rollout.seed}) was saved without its expert moves: "
+                                 "roll it out again")
+            if t < steps:
+                counts[t, move] += 1
+    return counts
+
+
+def oracle_moves_by_step(demonstrations: int, steps: int = DAGGER_ACTION_BUDGET) -> np.ndarray:
+    """:func:`moves_by_step` of ``demonstrations`` oracle episodes: along the plan, move t at action t.
+
+    The expert's answer equals the oracle's plan at every state of the oracle's episodes (a test holds
+    labkit to it), so this is counted, not rolled out.
+    """
+    counts = np.zeros((positive_int(steps, "steps"), len(EXPERT_STEP_NAMES)), np.int64)
+    for t in range(min(ACTIONS_PER_EPISODE, steps)):
+        counts[t, t] = int_in_range(demonstrations, "demonstrations", 0, MAX_BUDGET_LABELS)
+    return counts
+
+
+def off_plan_share(counts: np.ndarray) -> float:
+    """The share of the states counted in ``counts`` (:func:`moves_by_step`) that no demonstration shows."""
+    counts = np.asarray(counts)
+    total = int(counts.sum())
+    if total == 0:
+        raise ValueError("no states counted")
+    on_plan = sum(int(counts[t, t]) for t in range(min(ACTIONS_PER_EPISODE, counts.shape[0])))
+    return (total - on_plan) / total
 
 
 # --------------------------------------------------------------------------- a learner rollout
@@ -221,6 +296,7 @@ class LearnerEpisode:
     ``expert_acted[t]``: whether the expert's action was executed there instead of the learner's.
     ``labelled``: how many of the labels, from the first, count as expert labels (all but in the
     episode that fills a round's quota). ``action_budget``: the env's, recorded with the episode.
+    ``moves[t]``: :func:`expert_step` in that state (which of :data:`EXPERT_STEP_NAMES` the label is).
     """
 
     rollout: Rollout
@@ -231,6 +307,11 @@ class LearnerEpisode:
     beta: float = 0.0
     action_budget: int = DAGGER_ACTION_BUDGET
     seconds: float = 0.0
+    moves: list[int] | None = None
+
+    def __post_init__(self) -> None:
+        if self.moves is None:
+            self.moves = [MOVE_NOT_RECORDED] * len(self.labels)
 
     @property
     def first_grasp_missed(self) -> bool:
@@ -251,6 +332,7 @@ class LearnerEpisode:
         arrays.update(expert_acted=np.array(self.expert_acted, dtype=bool), labelled=np.array(self.labelled, np.int64),
                       round=np.array(self.round, np.int64), beta=np.array(self.beta, np.float64),
                       action_budget=np.array(self.action_budget, np.int64), seconds=np.array(self.seconds, np.float64))
+        arrays[MOVES_ARRAY] = np.array(self.moves, np.int64).reshape(-1)
         write_npz_atomic(Path(path), arrays)
         return Path(path)
 
@@ -263,16 +345,18 @@ class LearnerEpisode:
         try:
             with np.load(path, allow_pickle=False) as data:
                 extra = {name: data[name] for name in LEARNER_ARRAYS}
+                moves = data[MOVES_ARRAY] if MOVES_ARRAY in data.files else None
             steps = len(rollout.actions)
             labels = [{"pos": p, "rot": q, "release": int(rel)} for p, q, rel in
                       zip(extra["label_pos"], extra["label_rot"], extra["label_release"])]
             episode = cls(rollout, labels, [bool(x) for x in extra["expert_acted"]], int(extra["labelled"]),
                           int(extra["round"]), float(extra["beta"]), int(extra["action_budget"]),
-                          float(extra["seconds"]))
+                          float(extra["seconds"]), None if moves is None else [int(m) for m in moves])
         except (KeyError, ValueError, TypeError, OSError) as error:
             raise DemoFormatError(f"{path}: not a labkit learner episode ({type(error).__name__}: {error}); "
                                   f"{advice}") from None
-        if len(labels) != steps or len(episode.expert_acted) != steps or not 0 <= episode.labelled <= steps:
+        if len(labels) != steps or len(episode.expert_acted) != steps or len(episode.moves) != steps \
+                or not 0 <= episode.labelled <= steps:
             raise DemoFormatError(f"{path}: its labels do not match its {steps} actions; {advice}")
         return episode
 
@@ -298,9 +382,10 @@ def learner_rollout(env: PutInEnv, policy, seed: int, beta: float = 0.0, beta_se
     started = time.perf_counter()
     rng = np.random.default_rng(beta_seed)
     obs, info = env.reset(seed=seed, options=options)
-    observations, actions, infos, labels, expert_acted = [obs], [], [info], [], []
+    observations, actions, infos, labels, expert_acted, moves = [obs], [], [info], [], [], []
     done = False
     while not done:
+        moves.append(expert_step(env))
         label = expert_action(env)
         by_expert = bool(rng.random() < beta)
         action = label if by_expert else policy.act(observations, info["instruction"])
@@ -313,7 +398,28 @@ def learner_rollout(env: PutInEnv, policy, seed: int, beta: float = 0.0, beta_se
         done = terminated or truncated
     rollout = Rollout(infos[0]["instruction"], seed, observations, actions, bool(info["success"]), info["failure"], infos)
     return LearnerEpisode(rollout, labels, expert_acted, len(labels), int(round), beta, int(env.unwrapped.action_budget),
-                          time.perf_counter() - started)
+                          time.perf_counter() - started, moves)
+
+
+class MissedGrip:
+    """A learner that misses its first grip and is then the expert: notebook 09's picture of a recovery.
+
+    Its first two moves are the oracle's plan (above the object, down onto it) with the cup left
+    off for the press, so the cup comes up empty (notebook 02's clumsy learner); from then on it
+    makes :func:`expert_action`'s moves. Within the oracle's four actions that cannot succeed; with
+    :data:`DAGGER_ACTION_BUDGET` it presses again and finishes.
+    """
+
+    def __init__(self, env: PutInEnv) -> None:
+        self.env = env
+
+    def act(self, history: Sequence[Any], instruction: str) -> dict[str, Any]:
+        t = len(history) - 1
+        if t <= GRASP_ACTION:
+            target, _ = waypoint(self.env, t)
+            return {"pos": target.astype(np.float32), "rot": DOWN_QUAT_XYZW.astype(np.float32),
+                    "release": int(t == GRASP_ACTION)}
+        return expert_action(self.env)
 
 
 def dagger_env(task: Task, image_size: tuple[int, int]) -> PutInEnv:
@@ -537,7 +643,7 @@ class Scale:
             "recipe": dataclasses.asdict(recipe),
             "seed": self.seed, "task": self.task.to_json(), "action_budget": DAGGER_ACTION_BUDGET,
             "rollout_seed": ROLLOUT_SEED, "round_seed_stride": ROUND_SEED_STRIDE, "test_seed": TEST_SEED,
-            "expert": {"put_down_clearance_m": PUT_DOWN_CLEARANCE_M},
+            "expert": {"put_down_clearance_m": PUT_DOWN_CLEARANCE_M, "hover_band_m": list(HOVER_BAND_M)},
             "precision": precision_name(recipe, resolve_device(device)),
         }
         return json.loads(json.dumps(settings))
@@ -545,8 +651,9 @@ class Scale:
 
 #: The command line's default: three budgets, three rounds, 100 test episodes per policy (tens of minutes on 2 cores).
 CLI_SCALE = Scale("cli", budgets=(80, 160, 320), rounds=3, eval_episodes=100)
-#: Notebook 09's: one budget, two rounds, fewer samples per training and 30 test episodes (minutes on 2 cores).
-NOTEBOOK_SCALE = Scale("notebook", budgets=(160,), rounds=2, eval_episodes=30, train_samples=TRAIN_SAMPLES // 3)
+#: Notebook 09's: one budget, two rounds, a third of the samples per training and 20 test episodes, as
+#: notebooks 04-06 judge theirs (minutes on 2 cores).
+NOTEBOOK_SCALE = Scale("notebook", budgets=(160,), rounds=2, eval_episodes=20, train_samples=TRAIN_SAMPLES // 3)
 SCALES = {scale.name: scale for scale in (CLI_SCALE, NOTEBOOK_SCALE)}
 
 
@@ -647,6 +754,34 @@ def _bc_folder(out: Path, n: int) -> Path:
     return out / "bc" / f"demos_{n:05d}"
 
 
+def _round_folder(out: Path, budget: int, r: int) -> Path:
+    return Path(out) / "dagger" / f"budget_{budget:05d}" / f"round_{r:02d}"
+
+
+def policy_folder(out: str | Path, scale: Scale, budget: int, method: str = "dagger", round: int | None = None) -> Path:
+    """The checkpoint folder (``last.pt`` in it) of one policy of a comparison in ``out``.
+
+    ``method`` "bc": BC at ``budget`` labels; "dagger": DAgger's policy of ``round`` (0: its BC start;
+    None: its last round).
+    """
+    n0, quotas = scale.plan(budget)
+    if method == "bc":
+        return _bc_folder(Path(out), budget // ACTIONS_PER_EPISODE)
+    if method != "dagger":
+        raise SettingError(f"method must be 'bc' or 'dagger', got {shown(method)}")
+    r = len(quotas) if round is None else int_in_range(round, "round", 0, len(quotas))
+    return _bc_folder(Path(out), n0) if r == 0 else _round_folder(out, budget, r) / "train"
+
+
+def round_episodes(out: str | Path, budget: int, round: int) -> list[LearnerEpisode]:
+    """The learner episodes DAgger's ``round`` (1, 2, …) rolled out and labelled at ``budget`` labels, in order."""
+    folder = _round_folder(out, budget, int_in_range(round, "round", 1, MAX_ROUNDS)) / "episodes"
+    files = sorted(folder.glob("episode_*.npz"))
+    if not files:
+        raise FileNotFoundError(f"{folder}: no learner episodes; run the comparison (labkit.dagger.compare) first")
+    return [LearnerEpisode.load(f) for f in files]
+
+
 def _bc(ctx: _Context, n: int) -> dict[str, Any]:
     """BC on the first ``n`` demonstrations, trained and judged once (DAgger's round 0 is one of these)."""
     key = str(n)
@@ -697,31 +832,75 @@ def _round_episodes(ctx: _Context, folder: Path, checkpoint: Path, budget: int, 
     return episodes
 
 
-def _dagger(ctx: _Context, budget: int) -> list[dict[str, Any]]:
-    """DAgger at ``budget`` labels: round 0 (BC), then each round rolled out, relabelled, aggregated, retrained, judged."""
+def dagger_loop(policy: Any, rounds: int, roll_out: Callable[[Any, int], list[Any]],
+                retrain: Callable[[list[Any], int], Any]) -> list[Any]:
+    """The DAgger loop (Ross, Gordon and Bagnell, 2011, Algorithm 3.1): the policies of rounds 0 to ``rounds``.
+
+    ``policy``: round 0's (behavioural cloning on the demonstrations). Round r = 1 … ``rounds``
+    rolls out the *latest* policy, ``roll_out(policy, r)`` (its visited states, each labelled by the
+    expert), adds them to everything the earlier rounds gathered, and trains round r's policy on the
+    whole aggregate, ``retrain(episodes, r)`` (the demonstrations are the retrain's own). What a
+    policy is, is the caller's: :func:`compare` passes checkpoint folders.
+    """
+    rounds = int_in_range(rounds, "rounds", 0, MAX_ROUNDS)
+    policies, aggregate = [policy], []
+    for r in range(1, rounds + 1):
+        aggregate = aggregate + list(roll_out(policies[-1], r))
+        policies.append(retrain(aggregate, r))
+    return policies
+
+
+def _dagger(ctx: _Context, budget: int, loop: Callable[..., list[Any]] = dagger_loop) -> list[dict[str, Any]]:
+    """DAgger at ``budget`` labels: round 0 (BC), then ``loop`` (:func:`dagger_loop`) rolling out, relabelling,
+    aggregating and retraining, each round's policy judged. The policies ``loop`` passes around are checkpoint folders."""
     n0, quotas = ctx.scale.plan(budget)
     run = ctx.state["dagger"].setdefault(str(budget), {"rounds": []})
-    base = ctx.out / "dagger" / f"budget_{budget:05d}"
     first = _bc(ctx, n0)
     rounds = [{"round": 0, "demos": n0, "learner_episodes": 0, "new_labels": first["labels"], "labels": first["labels"],
                "rollout_s": 0.0, **{k: v for k, v in first.items() if k not in ("demos", "labels")}}]
-    previous = _bc_folder(ctx.out, n0)
-    learner: list[LearnerEpisode] = []
-    for r, quota in enumerate(quotas, start=1):
-        folder = base / f"round_{r:02d}"
-        episodes = _round_episodes(ctx, folder / "episodes", previous / "last.pt", budget, r, quota)
-        learner += episodes
+    new: dict[int, list[LearnerEpisode]] = {}  # each round's episodes, as rolled out
+    made: set[int] = set()  # the rounds retrained
+
+    def policy_of(r: int) -> Path:  # the checkpoint folder of round r's policy
+        return _bc_folder(ctx.out, n0) if r == 0 else _round_folder(ctx.out, budget, r) / "train"
+
+    def roll_out(previous: Path, r: int) -> list[LearnerEpisode]:
+        # checked here, before anything is written, so that a wrong loop never leaves wrong data in the folder
+        if not is_int(r) or not 1 <= r <= len(quotas) or r in new or (r > 1 and r - 1 not in made):
+            raise SettingError(f"DAgger's loop rolled out round {shown(r)}: valid are rounds 1 to {len(quotas)}, in "
+                               f"order, each once, after the previous round's retraining (rolled out so far: "
+                               f"{sorted(new)}, retrained: {sorted(made)})")
+        if Path(previous) != policy_of(r - 1):
+            raise SettingError(f"DAgger's round {r} rolls out the latest policy, round {r - 1}'s; the loop gave "
+                               f"another ({shown(str(previous))})")
+        new[r] = _round_episodes(ctx, _round_folder(ctx.out, budget, r) / "episodes", Path(previous) / "last.pt", budget, r,
+                                 quotas[r - 1])
+        return list(new[r])
+
+    def retrain(learner: list[LearnerEpisode], r: int) -> Path:
+        folder = _round_folder(ctx.out, budget, r)
+        if not is_int(r) or r not in new or r in made:
+            raise SettingError(f"DAgger's loop retrained round {shown(r)}: valid is the round just rolled out, once "
+                               f"(rolled out so far: {sorted(new)}, retrained: {sorted(made)})")
+        learner = list(learner)
+        want = [ep for k in range(1, r + 1) for ep in new[k]]
+        if len(learner) != len(want) or any(a is not b for a, b in zip(learner, want)):
+            got = sorted({ep.round for ep in learner if isinstance(ep, LearnerEpisode)})
+            raise SettingError(f"DAgger's round {r} trains on every learner episode of rounds 1 to {r}, in order "
+                               f"({len(want)} episodes); the loop gave {len(learner)} (from rounds {got})")
+        made.add(r)
+        episodes = new[r]
         if r > len(run["rounds"]):
             labels = ACTIONS_PER_EPISODE * n0 + sum(ep.labelled for ep in learner)
             data = AggregatedDataset(ctx.demos, n0, learner, frames=ctx.frames, repeat=_repeat(ctx.scale, labels),
                                      tag={"dagger_budget": budget, "round": r})
-            note(f"dagger: budget {budget}, round {r}: {quota} new labels from {len(episodes)} learner episodes, "
-                 f"training on {labels}")
+            note(f"dagger: budget {budget}, round {r}: {quotas[r - 1]} new labels from {len(episodes)} learner "
+                 f"episodes, training on {labels}")
             trained = _train(ctx, data, folder / "train")
             missed = [ep for ep in episodes if ep.first_grasp_missed]
             acted = [a for ep in episodes for a in ep.expert_acted]
-            entry = {"round": r, "demos": n0, "learner_episodes": len(episodes), "new_labels": quota, "labels": labels,
-                     "beta": ctx.scale.beta ** r, "expert_share": round(float(np.mean(acted)), 4),
+            entry = {"round": r, "demos": n0, "learner_episodes": len(episodes), "new_labels": quotas[r - 1],
+                     "labels": labels, "beta": ctx.scale.beta ** r, "expert_share": round(float(np.mean(acted)), 4),
                      "learner_success_rate": round(float(np.mean([ep.rollout.success for ep in episodes])), 4),
                      "learner_missed_grasp": len(missed), "repeat": data.repeat,
                      "rollout_s": round(sum(ep.seconds for ep in episodes), 2),
@@ -730,9 +909,15 @@ def _dagger(ctx: _Context, budget: int) -> list[dict[str, Any]]:
             note(f"dagger: budget {budget}, round {r}: {entry['successes']}/{entry['episodes']} held-out successes")
             run["rounds"].append(entry)
             ctx.save()
-        rounds.append(run["rounds"][r - 1])
-        previous = folder / "train"
-    return rounds
+        return folder / "train"
+
+    policies = loop(policy_of(0), len(quotas), roll_out, retrain)
+    if made != set(range(1, len(quotas) + 1)) or not isinstance(policies, (list, tuple)) \
+            or [Path(p) if isinstance(p, (str, Path)) else p for p in policies] != [policy_of(r) for r in range(len(quotas) + 1)]:
+        raise SettingError(f"DAgger's loop must retrain rounds 1 to {len(quotas)} once each and return the policies "
+                           f"of rounds 0 to {len(quotas)}, oldest first; it retrained {sorted(made)} and returned "
+                           f"{shown(policies)}")
+    return rounds + run["rounds"][:len(quotas)]
 
 
 def _method(rounds_or_entry: dict[str, Any], **extra: Any) -> dict[str, Any]:
@@ -757,7 +942,7 @@ def check_run(out: str | Path, scale: Scale, *, workers: int = 1,
 
 
 def compare(out: str | Path, scale: Scale = CLI_SCALE, *, results: str | Path | None = None, workers: int = 1,
-            device: str | torch.device | None = "auto") -> dict[str, Any]:
+            device: str | torch.device | None = "auto", loop: Callable[..., list[Any]] = dagger_loop) -> dict[str, Any]:
     """BC against DAgger at each of ``scale.budgets`` expert labels; the results (written to ``results`` if given).
 
     For each budget B: BC trains on B / 4 demonstrations; DAgger on ``scale.plan(B)``'s
@@ -771,7 +956,8 @@ def compare(out: str | Path, scale: Scale = CLI_SCALE, *, results: str | Path | 
     seconds. ``out``: the run's folder (demonstrations, checkpoints, learner episodes,
     ``state.json``); the same call on it continues where it stopped, and other settings (but the
     budgets, each its own runs) are refused with :class:`DaggerSettingsError`. ``workers``: the
-    demonstrations' collection processes (the data does not depend on them).
+    demonstrations' collection processes (the data does not depend on them). ``loop``: what runs
+    the rounds, :func:`dagger_loop` or an answer to notebook 09's exercise with its arguments.
     """
     identity, state = check_run(out, scale, workers=workers, device=device)
     out = Path(out)
@@ -786,7 +972,7 @@ def compare(out: str | Path, scale: Scale = CLI_SCALE, *, results: str | Path | 
     table = []
     for budget in sorted(scale.budgets):
         bc = _bc(ctx, budget // ACTIONS_PER_EPISODE)
-        rounds = _dagger(ctx, budget)
+        rounds = _dagger(ctx, budget, loop)
         final = rounds[-1]
         seconds = round(sum(r["rollout_s"] + r["train_s"] for r in rounds), 2)
         table.append({
@@ -845,4 +1031,35 @@ def format_results(results: dict[str, Any]) -> str:
         for r in row["dagger"]["rounds"]:
             lines.append(f"| {row['labels']} | {r['round']} | {r['labels']} | {_rate(r)} | {_recovered(r)} | "
                          f"{r['rollout_s'] + r['train_s']:.0f} |")
+    return "\n".join(lines)
+
+
+def conclusion(results: dict[str, Any], off_plan: float | None = None) -> str:
+    """What a comparison's numbers say, budget by budget, in sentences: who won, by how much, whether
+    the 95 % intervals are clear of each other, each of DAgger's rounds, the recoveries, and, where
+    DAgger did not win, what it spent its labels on. ``off_plan``: :func:`off_plan_share` of its
+    first round's states, if known. Notebook 09's closing cell prints it, so that the verdict is
+    the student's own numbers, whichever way they fall."""
+    lines = []
+    for row in results["budgets"]:
+        bc, dg = row["bc"], row["dagger"]
+        points = round(100 * (dg["success_rate"] - bc["success_rate"]))
+        if dg["interval"][0] > bc["interval"][1]:
+            verdict = f"DAgger beat BC by {points} points, and the two intervals are clear of each other"
+        elif bc["interval"][0] > dg["interval"][1]:
+            verdict = f"BC beat DAgger by {-points} points, and the two intervals are clear of each other"
+        elif points == 0:
+            verdict = "they tied"
+        else:
+            verdict = (f"{'DAgger' if points > 0 else 'BC'} is ahead by {abs(points)} points, but the intervals overlap: "
+                       f"{bc['episodes']} test episodes cannot tell the two apart")
+        lines.append(f"At {row['labels']} labels: BC {_rate(bc)}, DAgger {_rate(dg)}. {verdict}.")
+        lines.append("  DAgger's rounds: " + " -> ".join(f"round {r['round']} {r['successes']}/{r['episodes']}"
+                                                         for r in dg["rounds"]) + ".")
+        lines.append(f"  Recoveries after a missed first grip: BC {_recovered(bc)}, DAgger {_recovered(dg)}.")
+        if points <= 0:
+            learner_labels = dg["labels"] - ACTIONS_PER_EPISODE * dg["demos"]
+            where = "" if off_plan is None else f", {off_plan:.0%} of its first round's off the demonstrations' plan"
+            lines.append(f"  DAgger spent {learner_labels} of its labels on the learner's own states{where}; BC spent "
+                         f"them on {bc['demos'] - dg['demos']} more demonstrations, every state on the plan.")
     return "\n".join(lines)

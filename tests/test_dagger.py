@@ -98,6 +98,29 @@ def test_the_expert_recovers_from_a_missed_grasp_and_the_larger_budget_lets_it(e
     assert not rollout(env, act, seed, max_actions=ACTIONS_PER_EPISODE).success
 
 
+@pytest.mark.parametrize("seed", [0, 5])
+@pytest.mark.parametrize("aside_m", [0.03, 0.08])
+def test_the_expert_descends_from_a_hover_beside_the_point_and_succeeds(env, seed, aside_m):
+    """A learner that stops beside the object (or the container) at the approach height is told to go down
+    onto the right point, not to hover again; hovering farther aside than high, or far above, it is told to go above."""
+    env.reset(seed=seed)
+    target, _ = waypoint(env, 0)
+    env.step({"pos": target + [aside_m, 0.0, 0.0], "rot": DOWN_QUAT_XYZW, "release": 0})
+    assert env.holding is None and expert_step(env) == 1
+    env.step(expert_action(env))
+    assert env.holding == env.instruction.pick and expert_step(env) == 2
+    target, _ = waypoint(env, 2)
+    env.step({"pos": target + [0.0, aside_m, 0.0], "rot": DOWN_QUAT_XYZW, "release": 0})
+    assert expert_step(env) == 3
+    _, _, terminated, _, info = env.step(expert_action(env))
+    assert terminated and info["success"]
+    env.reset(seed=seed)
+    target, _ = waypoint(env, 0)
+    for off in ([0.2, 0.0, 0.0], [0.05, 0.0, 0.2]):  # farther aside than above it; aside and above the band
+        env.step({"pos": target + off, "rot": DOWN_QUAT_XYZW, "release": 0})
+        assert expert_step(env) == 0, off
+
+
 def test_the_expert_puts_a_wrong_item_down(env):
     env.reset(seed=1)
     distractor = env.items[2]
@@ -125,7 +148,8 @@ def notebook_02_expert():
 
 
 def test_the_expert_answers_as_notebook_02s_homework_does(env):
-    """02's answer is the reference of labkit's expert wherever it is defined (not with a wrong item on the cup)."""
+    """02's answer (the footprint-radius rule) is labkit's expert on the oracle's states and after a missed grasp;
+    labkit's adds the hover beside the point and putting a wrong item down."""
     answer, states = notebook_02_expert(), 0
     for seed in range(3):
         oracle = Oracle(env, seed=seed)
@@ -171,8 +195,13 @@ def test_a_learner_rollout_labels_every_visited_state(tmp_path):
         np.testing.assert_array_equal(replayed["pos"], label["pos"])
         assert replayed["release"] == label["release"]
         env.step(action)
+    env.reset(seed=r.seed)
+    for action, move in zip(r.actions, episode.moves):  # and each move is the expert's step there
+        assert expert_step(env) == move
+        env.step(action)
     back = LearnerEpisode.load(episode.save(tmp_path / "e.npz"))
     assert back.labelled == episode.labelled and back.action_budget == DAGGER_ACTION_BUDGET
+    assert back.moves == episode.moves
     np.testing.assert_array_equal(back.rollout.observations[-1]["rgb_top"], r.observations[-1]["rgb_top"])
     assert Rollout.load(tmp_path / "e.npz").seed == r.seed  # a saved rollout too: film strips read it
     # beta = 1: the expert acts at every step and succeeds within the oracle's four actions
@@ -230,8 +259,54 @@ def test_first_grasp_missed_and_recovery():
     assert [first_grasp_missed(r) for r in (held, missed, recovered, wrong)] == [False, True, True, True]
     out = recovery([held, missed, recovered, wrong])
     assert out["missed"] == 3 and out["recovered"] == 1 and out["rate"] == pytest.approx(1 / 3)
+    assert out["recovered_seeds"] == [0]
     assert 0 <= out["interval"][0] < 1 / 3 < out["interval"][1]
     assert recovery([held])["rate"] is None
+
+
+def test_moves_by_step_count_the_states_no_demonstration_shows(tmp_path):
+    env = dagger.dagger_env(TINY_SCALE.task, (32, 64))
+    hover = learner_rollout(env, Hover(), seed=4_000_000)
+    expert = learner_rollout(env, Hover(), seed=4_000_001, beta=1.0)
+    env.close()
+    counts = dagger.moves_by_step([hover, expert])
+    assert counts.shape == (DAGGER_ACTION_BUDGET, len(dagger.EXPERT_STEP_NAMES))
+    assert counts.sum() == hover.labelled + expert.labelled
+    assert [int(counts[t].sum()) for t in range(DAGGER_ACTION_BUDGET)] == [2, 2, 2, 2, 1, 1, 1, 1]
+    assert all(counts[t, t] >= 1 for t in range(ACTIONS_PER_EPISODE))  # the expert's own episode is on the plan
+    assert counts[1:, 0].sum() == DAGGER_ACTION_BUDGET - 1  # the hovering learner is told "above the object" again
+    demos = dagger.oracle_moves_by_step(5)
+    assert demos.sum() == 5 * ACTIONS_PER_EPISODE and dagger.off_plan_share(demos) == 0.0
+    assert dagger.off_plan_share(counts) == pytest.approx((DAGGER_ACTION_BUDGET - 1) / counts.sum())
+    # a file saved before the moves were kept reads as moves not recorded, and is not counted as any move
+    path = hover.save(tmp_path / "old.npz")
+    with np.load(path) as data:
+        arrays = {k: data[k] for k in data.files if k != dagger.MOVES_ARRAY}
+    np.savez(path, **arrays)
+    old = LearnerEpisode.load(path)
+    assert old.moves == [dagger.MOVE_NOT_RECORDED] * len(old.labels)
+    with pytest.raises(ValueError, match="without its expert moves: roll it out again"):
+        dagger.moves_by_step([old])
+    with pytest.raises(ValueError, match="no states counted"):
+        dagger.off_plan_share(np.zeros((2, 2)))
+
+
+def test_the_dagger_loop_rolls_out_the_latest_policy_and_aggregates_every_round():
+    calls = []
+
+    def roll_out(policy, r):
+        calls.append(("roll_out", policy, r))
+        return [f"e{r}a", f"e{r}b"]
+
+    def retrain(episodes, r):
+        calls.append(("retrain", tuple(episodes), r))
+        return f"p{r}"
+
+    assert dagger.dagger_loop("p0", 3, roll_out, retrain) == ["p0", "p1", "p2", "p3"]
+    assert calls == [("roll_out", "p0", 1), ("retrain", ("e1a", "e1b"), 1),
+                     ("roll_out", "p1", 2), ("retrain", ("e1a", "e1b", "e2a", "e2b"), 2),
+                     ("roll_out", "p2", 3), ("retrain", ("e1a", "e1b", "e2a", "e2b", "e3a", "e3b"), 3)]
+    assert dagger.dagger_loop("p0", 0, roll_out, retrain) == ["p0"]
 
 
 # --------------------------------------------------------------------------- settings
@@ -290,7 +365,9 @@ def test_the_results_file(run):
         assert method["episodes"] == TINY_SCALE.eval_episodes and 0 <= method["successes"] <= method["episodes"]
         low, high = method["interval"]
         assert 0 <= low <= method["success_rate"] <= high <= 1
-        assert set(method["recovery"]) == {"missed", "recovered", "rate", "interval"}
+        assert set(method["recovery"]) == {"missed", "recovered", "rate", "interval", "recovered_seeds"}
+        seeds = method["recovery"]["recovered_seeds"]
+        assert len(seeds) == method["recovery"]["recovered"] and all(dagger.TEST_SEED <= s for s in seeds)
     rounds = dg["rounds"]
     assert [r["round"] for r in rounds] == [0, 1, 2] and [r["labels"] for r in rounds] == [8, 10, 12]
     assert all({"success_rate", "interval", "recovery", "labels", "train_s", "rollout_s", "eval_s"} <= set(r)
@@ -327,6 +404,75 @@ def test_an_interrupted_comparison_continues_to_the_same_results(run, tmp_path, 
     last = "dagger/budget_00012/round_02/train/last.pt"
     a, b = (torch.load(f / last, weights_only=True)["state_dict"] for f in (whole_folder, cut))
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def wrong_loops():
+    """DAgger loops a student might write, each with what labkit's comparison says of it."""
+    def policy_zero_every_round(policy, rounds, roll_out, retrain):
+        policies, aggregate = [policy], []
+        for r in range(1, rounds + 1):
+            aggregate = aggregate + roll_out(policies[0], r)
+            policies.append(retrain(aggregate, r))
+        return policies
+
+    def latest_round_only(policy, rounds, roll_out, retrain):
+        policies = [policy]
+        for r in range(1, rounds + 1):
+            policies.append(retrain(roll_out(policies[-1], r), r))
+        return policies
+
+    def rounds_from_zero(policy, rounds, roll_out, retrain):
+        policies, aggregate = [policy], []
+        for r in range(rounds):
+            aggregate = aggregate + roll_out(policies[-1], r)
+            policies.append(retrain(aggregate, r))
+        return policies
+
+    def no_round_zero(policy, rounds, roll_out, retrain):
+        return dagger.dagger_loop(policy, rounds, roll_out, retrain)[1:]
+
+    return [(policy_zero_every_round, "rolls out the latest policy, round 1's"),
+            (latest_round_only, "trains on every learner episode of rounds 1 to 2"),
+            (rounds_from_zero, "rolled out round 0: valid are rounds 1 to 2"),
+            (no_round_zero, "return the policies of rounds 0 to 2")]
+
+
+@pytest.mark.parametrize("loop, says", wrong_loops(), ids=lambda v: getattr(v, "__name__", "says"))
+def test_a_wrong_loop_is_refused_and_leaves_the_folder_as_it_was(run, tmp_path, loop, says):
+    import shutil
+
+    folder, _, whole = run
+    copy = tmp_path / "run"
+    shutil.copytree(folder, copy)
+    before = contents(copy)
+    with pytest.raises(SettingError, match=says):
+        dagger.compare(copy, TINY_SCALE, device="cpu", loop=loop)
+    assert contents(copy) == before
+    # labkit's loop (or a right answer) on the same finished folder reads it all back, training nothing
+    assert without_times(dagger.compare(copy, TINY_SCALE, device="cpu", loop=dagger.dagger_loop)) == without_times(whole)
+    assert contents(copy) == before
+
+
+def test_the_policies_and_episodes_of_a_run_are_found(run):
+    folder, _, table = run
+    (row,) = table["budgets"]
+    assert dagger.policy_folder(folder, TINY_SCALE, 12, "bc") == folder / "bc" / "demos_00003"
+    assert dagger.policy_folder(folder, TINY_SCALE, 12, "dagger", 0) == folder / "bc" / "demos_00002"
+    last = dagger.policy_folder(folder, TINY_SCALE, 12)
+    assert last == folder / "dagger" / "budget_00012" / "round_02" / "train" and (last / "last.pt").exists()
+    episodes = dagger.round_episodes(folder, 12, 1)
+    assert len(episodes) == row["dagger"]["rounds"][1]["learner_episodes"] and all(ep.round == 1 for ep in episodes)
+    with pytest.raises(SettingError, match="method must be 'bc' or 'dagger'"):
+        dagger.policy_folder(folder, TINY_SCALE, 12, "dagr")
+    with pytest.raises(ValueError, match="round must be an integer from 0 to 2"):
+        dagger.policy_folder(folder, TINY_SCALE, 12, "dagger", 3)
+    with pytest.raises(FileNotFoundError, match="no learner episodes"):
+        dagger.round_episodes(folder, 12, 3)
+
+
+def contents(folder: Path) -> dict[str, bytes]:
+    """Every file's bytes: a wrong loop may touch the folder's files (a run rewrites what it read), never change them."""
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 def listing(folder: Path) -> dict[str, tuple[int, int]]:
