@@ -22,6 +22,7 @@ from matplotlib.patches import Patch
 from labkit import catalog
 from labkit.argcheck import positive_int
 from labkit.env import CAMERAS, camera_matrices, render_item
+from labkit.rollouts import ACTIONS_PER_EPISODE
 
 
 def _finish(fig: Figure) -> Figure:
@@ -512,4 +513,71 @@ def generalization_chart(table: Mapping) -> Figure:
                        plt.Line2D([], [], color="C7", marker="s", fillstyle="none", linestyle="none", label="baseline"),
                        plt.Line2D([], [], color="C3", label="target")],
               frameon=False, fontsize=8, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=3)
+    return _finish(fig)
+
+
+# --------------------------------------------------------------------------- DAgger (notebook 09)
+
+
+def covariate_shift(demos: np.ndarray, learner: np.ndarray, move_names: Sequence[str],
+                    titles: Sequence[str] = ("the demonstrations", "the learner's own episodes")) -> Figure:
+    """Where the states are: for each action index (rows) the expert's move there (columns), as counts.
+
+    ``demos`` and ``learner`` are :func:`labkit.dagger.moves_by_step` tables (actions × moves). The
+    demonstrations fill the plan's diagonal only; every learner state off it is one no
+    demonstration shows. Each panel is shaded by its own share of states per cell.
+    """
+    tables = [np.asarray(demos), np.asarray(learner)]
+    if tables[0].shape != tables[1].shape or tables[0].shape[1] != len(move_names):
+        raise ValueError(f"both tables must be actions x {len(move_names)} moves of the same shape, got "
+                         f"{tables[0].shape} and {tables[1].shape}")
+    steps = tables[0].shape[0]
+    fig, axes = plt.subplots(1, 2, figsize=(9.5, 0.9 + 0.42 * steps), constrained_layout=True, sharey=True)
+    for ax, counts, title in zip(axes, tables, titles):
+        share = counts / max(1, counts.sum())
+        ax.imshow(share, cmap="Blues", vmin=0, vmax=max(1e-9, float(share.max())), aspect="auto")
+        for (t, m), n in np.ndenumerate(counts):
+            if n:
+                ax.text(m, t, str(int(n)), ha="center", va="center", fontsize=8,
+                        color="white" if share[t, m] > 0.6 * share.max() else "black")
+        for t in range(min(steps, ACTIONS_PER_EPISODE)):  # the plan: move t at action t, for the oracle's actions
+            ax.add_patch(plt.Rectangle((t - 0.5, t - 0.5), 1, 1, fill=False, edgecolor="C1", linewidth=1.2))
+        ax.set_xticks(range(len(move_names)), [n.replace(", ", ",\n").replace(" the ", "\nthe ") for n in move_names],
+                      fontsize=7)
+        ax.set_title(f"{title}: {int(counts.sum())} states", fontsize=9)
+        ax.set_xlabel("the expert's move in the state")
+    axes[0].set_yticks(range(steps), [f"action {t}" for t in range(steps)], fontsize=8)
+    axes[0].set_ylabel("when (action index)")
+    return _finish(fig)
+
+
+def dagger_rounds(results: Mapping) -> Figure:
+    """DAgger's held-out success after each round against BC's, by expert labels used, with 95 % intervals.
+
+    ``results`` is what :func:`labkit.dagger.compare` returns: one line per budget for DAgger's
+    rounds (round 0 is BC on fewer demonstrations), and BC at the budget's labels as a square.
+    """
+    fig, ax = plt.subplots(figsize=(6.5, 3.6), constrained_layout=True)
+    for i, row in enumerate(results["budgets"]):
+        color = f"C{i}"
+        rounds = row["dagger"]["rounds"]
+        labels = [r["labels"] for r in rounds]
+        rates = np.array([100 * r["success_rate"] for r in rounds])
+        low = rates - [100 * r["interval"][0] for r in rounds]
+        high = [100 * r["interval"][1] for r in rounds] - rates
+        ax.errorbar(labels, rates, yerr=[low, high], marker="o", color=color, capsize=3,
+                    label=f"DAgger, rounds 0–{len(rounds) - 1} ({row['labels']} labels)")
+        for r, x, y in zip(rounds, labels, rates):
+            ax.annotate(f"r{r['round']}", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7, color=color)
+        bc = row["bc"]
+        y = 100 * bc["success_rate"]
+        ax.errorbar([bc["labels"]], [y], yerr=[[y - 100 * bc["interval"][0]], [100 * bc["interval"][1] - y]],
+                    marker="s", markersize=7, color=color, mfc="white", capsize=3, linestyle="none",
+                    label=f"BC, {bc['demos']} demonstrations ({bc['labels']} labels)")
+    episodes = results["budgets"][0]["bc"]["episodes"]
+    ax.set_xlabel("expert labels used")
+    ax.set_ylabel(f"held-out success (%), {episodes} episodes")
+    ax.set_ylim(-3, 103)
+    ax.grid(alpha=0.3)
+    ax.legend(frameon=False, fontsize=8)
     return _finish(fig)

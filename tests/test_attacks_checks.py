@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 import torch
 
-from labkit import demos, embedding, episodes, language, oracle, policy, stacking, stats, tasks
+from labkit import dagger, demos, embedding, episodes, language, oracle, policy, stacking, stats, tasks
 from labkit import env as lkenv
 from labkit.course import checks
 from labkit.course.checks import CheckFailed, common
@@ -59,6 +59,8 @@ REFERENCE: dict[str, Callable[..., Any]] = {
     "check_average_success": stats.average_success,
     "check_lookalikes": tasks.lookalikes,
     "check_wording_of": tasks.wording_of,
+    "check_dagger_loop": dagger.dagger_loop,
+    "check_hovering_near": dagger.hovering_near,
 }
 CHECKS = [name for name in checks.__all__ if name.startswith("check_")]
 
@@ -478,10 +480,65 @@ def _wording_of() -> list[Attack]:
     ]
 
 
+def _hovering_near() -> list[Attack]:
+    c = "check_hovering_near"
+    return [
+        *generic(c, ("return True or False",)),
+        Attack(c, "array", lambda tip, point: np.array([dagger.hovering_near(tip, point)]), ("return True or False",)),
+        Attack(c, "numpy-bool", lambda tip, point: np.bool_(dagger.hovering_near(tip, point)), None),
+        Attack(c, "changes-tip", lambda tip, point: bool(tip.fill(0.0)), ("in place",)),
+    ]
+
+
+def _dagger_loop() -> list[Attack]:
+    c = "check_dagger_loop"
+
+    def policy_zero_every_round(policy, rounds, roll_out, retrain):
+        policies, aggregate = [policy], []
+        for r in range(1, rounds + 1):
+            aggregate = aggregate + roll_out(policy, r)
+            policies.append(retrain(aggregate, r))
+        return policies
+
+    def latest_round_only(policy, rounds, roll_out, retrain):
+        policies = [policy]
+        for r in range(1, rounds + 1):
+            policies.append(retrain(roll_out(policies[-1], r), r))
+        return policies
+
+    def one_round_too_many(policy, rounds, roll_out, retrain):
+        return dagger.dagger_loop(policy, rounds + 1, roll_out, retrain)[:rounds + 1]
+
+    def retrain_first(policy, rounds, roll_out, retrain):
+        policies, aggregate = [policy], []
+        for r in range(1, rounds + 1):
+            policies.append(retrain(aggregate, r))
+            aggregate = aggregate + roll_out(policies[-1], r)
+        return policies
+
+    def extends_one_list(policy, rounds, roll_out, retrain):  # right: retrain sees the list as it is then
+        policies, aggregate = [policy], []
+        for r in range(1, rounds + 1):
+            aggregate.extend(roll_out(policies[-1], r))
+            policies.append(retrain(aggregate, r))
+        return policies
+
+    return [
+        *generic(c, ("without calling roll_out or retrain",)),
+        Attack(c, "policy-zero", policy_zero_every_round, ("rolled out round 0's policy", "latest")),
+        Attack(c, "latest-only", latest_round_only, ("aggregates",)),
+        Attack(c, "too-many", one_round_too_many, ("asks for 3 rounds",)),
+        Attack(c, "retrain-first", retrain_first, ("rolls out, then retrains",)),
+        Attack(c, "tuple", lambda *a: tuple(dagger.dagger_loop(*a)), None),
+        Attack(c, "extends", extends_one_list, None),
+        Attack(c, "no-round-0", lambda *a: dagger.dagger_loop(*a)[1:], ("starts with round 0's policy",)),
+    ]
+
+
 ATTACKS = [*_release_rule(), *_to_container_frame(), *_rests_inside(), *_waypoint(), *_yaw_quat(),
            *_failure_filter(), *_algorithm_1(), *_aligned_input(), *_normalize_pos(), *_bc_loss(),
            *_stack_frames(), *_early_fusion(), *_cosine_similarity(), *_mean_pool(), *_success_interval(),
-           *_average_success(), *_lookalikes(), *_wording_of()]
+           *_average_success(), *_lookalikes(), *_wording_of(), *_hovering_near(), *_dagger_loop()]
 
 
 def shorten_the_limit(monkeypatch: pytest.MonkeyPatch, seconds: float = LOOP_LIMIT_S) -> None:

@@ -450,6 +450,49 @@ def test_check_wording_of(capsys: pytest.CaptureFixture[str]) -> None:
     fails(checks.check_wording_of, lambda sentence, i: sentence, "keeps '\\{pick\\}' and '\\{place\\}'")
 
 
+def test_check_hovering_near(capsys: pytest.CaptureFixture[str]) -> None:
+    from labkit import dagger
+
+    passes(checks.check_hovering_near, dagger.hovering_near, capsys)
+    fails(checks.check_hovering_near, lambda tip, point: bool(np.hypot(*(tip - point)[:2]) <= tip[2] - point[2]),
+          "above the band")  # no band
+    fails(checks.check_hovering_near, lambda tip, point: bool(
+        0.05 <= tip[2] - point[2] <= 0.15 and np.linalg.norm(tip - point) <= tip[2] - point[2]), "x and y only")
+    fails(checks.check_hovering_near, lambda tip, point: True, "flatter than 45")
+    fails(checks.check_hovering_near, lambda tip, point: 1, "return True or False")
+
+
+def test_check_dagger_loop(capsys: pytest.CaptureFixture[str]) -> None:
+    from labkit import dagger
+
+    passes(checks.check_dagger_loop, dagger.dagger_loop, capsys)
+
+    def policy_zero(policy, rounds, roll_out, retrain):
+        policies, aggregate = [policy], []
+        for r in range(1, rounds + 1):
+            aggregate = aggregate + roll_out(policy, r)
+            policies.append(retrain(aggregate, r))
+        return policies
+
+    def newest_only(policy, rounds, roll_out, retrain):
+        policies = [policy]
+        for r in range(1, rounds + 1):
+            policies.append(retrain(roll_out(policies[-1], r), r))
+        return policies
+
+    def from_zero(policy, rounds, roll_out, retrain):
+        policies, aggregate = [policy], []
+        for r in range(rounds):
+            aggregate = aggregate + roll_out(policies[-1], r)
+            policies.append(retrain(aggregate, r))
+        return policies
+
+    fails(checks.check_dagger_loop, policy_zero, "rounds=3", "latest one")
+    fails(checks.check_dagger_loop, newest_only, "round 2 retrained on its own episodes only", "aggregates")
+    fails(checks.check_dagger_loop, from_zero, "numbered 1 to rounds")
+    fails(checks.check_dagger_loop, lambda *a: dagger.dagger_loop(*a)[1:], "starts with round 0's policy")
+
+
 # The limit needs no SIGALRM (labkit 0.7): the answer runs in a thread the check watches, on every
 # platform (tests/test_attacks_checks.py attacks it: bare-except loops, other threads, no SIGALRM).
 

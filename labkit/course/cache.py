@@ -143,3 +143,33 @@ def cached_train(config, demos, recipe="notebook", epochs: int | None = None, se
     note(f"{'loading' if (folder / 'history.json').exists() else 'training'} {shown(folder)}")
     return train(config, demos, epochs=epochs, eval_every=eval_every, eval_episodes=eval_episodes, seed=seed,
                  out=folder, recipe=recipe, n_distractors=n_distractors, device=device)
+
+
+def dagger_folder(scale=None, device="auto") -> Path:
+    """``data/cache/dagger-<hash>/``: where :func:`cached_dagger` keeps a comparison (not created here).
+
+    The hash covers everything :func:`labkit.dagger.compare` refuses to continue with changed (the
+    scale's settings, the expert's, the precision) and the budgets.
+    """
+    from labkit import dagger  # torch only when a notebook runs DAgger
+
+    scale = dagger.NOTEBOOK_SCALE if scale is None else scale
+    return cache_folder("dagger", {**scale.identity(device), "budgets": sorted(scale.budgets)})
+
+
+def cached_dagger(loop=None, scale=None, device="auto") -> tuple[Path, dict[str, Any]]:
+    """Notebook 09's BC-against-DAgger comparison (:func:`labkit.dagger.compare`), run once, then read.
+
+    ``loop``: what runs DAgger's rounds (:func:`labkit.dagger.dagger_loop`, or the notebook's answer
+    to its exercise; a loop that breaks DAgger's rules is refused before it writes anything, so a
+    wrong answer never leaves wrong data in the cache). ``scale``: :data:`labkit.dagger.NOTEBOOK_SCALE`
+    unless given. Returns the folder (relative to the working directory) and the results.
+    """
+    from labkit import dagger  # torch only when a notebook runs DAgger
+
+    scale = dagger.NOTEBOOK_SCALE if scale is None else scale
+    folder = dagger_folder(scale, device)
+    note(f"{'reading' if (folder / dagger.STATE_FILE).exists() else 'running'} {shown(folder)}")
+    results = dagger.compare(shown(folder), scale, workers=NOTEBOOK_WORKERS, device=device,
+                             loop=dagger.dagger_loop if loop is None else loop)
+    return shown(folder), results

@@ -21,7 +21,7 @@ lkenv.release_rule)``: :func:`exercise` uses labkit's version while the exercise
 (``fallback.py``). So a notebook needs only ``from labkit.course import checks``.
 
 One module per notebook, named after the stage it checks: notebook 01's checks are in
-``labkit/course/checks/env.py``, notebook 04's in ``labkit/course/checks/embedding.py``, notebook 08's in ``generalization.py``; what they share (the
+``labkit/course/checks/env.py``, notebook 04's in ``labkit/course/checks/embedding.py``, notebook 08's in ``generalization.py``, notebook 09's in ``dagger.py``; what they share (the
 error, tolerances, wording, the time limit) is in ``labkit/course/checks/common.py``. Every check is imported
 here, so ``labkit.course.checks.check_...`` is the name a notebook uses (``labkit.checks``, its alias,
 is deprecated and goes in labkit 0.8).
@@ -37,6 +37,7 @@ from labkit.course.checks.stacking import check_stack_frames, check_early_fusion
 from labkit.course.checks.language import check_cosine_similarity, check_mean_pool
 from labkit.course.checks.experiment import check_success_interval, check_average_success
 from labkit.course.checks.generalization import check_lookalikes, check_wording_of
+from labkit.course.checks.dagger import check_dagger_loop, check_hovering_near
 
 __all__ = [
     "CheckFailed",
@@ -60,4 +61,6 @@ __all__ = [
     "check_average_success",
     "check_lookalikes",
     "check_wording_of",
+    "check_hovering_near",
+    "check_dagger_loop",
 ]
