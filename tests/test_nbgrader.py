@@ -125,7 +125,8 @@ def course(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_the_course_has_notebooks() -> None:
-    assert len(COURSE) == 8, [p.name for p in COURSE]
+    numbers = [p.name[:2] for p in COURSE]
+    assert numbers == [f"{k:02d}" for k in range(1, 10)], [p.name for p in COURSE]  # 01 to 09, none missing
 
 
 @pytest.mark.parametrize("path", COURSE, ids=lambda p: p.stem)
