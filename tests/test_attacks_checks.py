@@ -25,6 +25,7 @@ import numpy as np
 import pytest
 import torch
 
+import dagger_loops  # tests/dagger_loops.py
 from labkit import dagger, demos, embedding, episodes, language, oracle, policy, stacking, stats, tasks
 from labkit import env as lkenv
 from labkit.course import checks
@@ -492,46 +493,15 @@ def _hovering_near() -> list[Attack]:
 
 def _dagger_loop() -> list[Attack]:
     c = "check_dagger_loop"
-
-    def policy_zero_every_round(policy, rounds, roll_out, retrain):
-        policies, aggregate = [policy], []
-        for r in range(1, rounds + 1):
-            aggregate = aggregate + roll_out(policy, r)
-            policies.append(retrain(aggregate, r))
-        return policies
-
-    def latest_round_only(policy, rounds, roll_out, retrain):
-        policies = [policy]
-        for r in range(1, rounds + 1):
-            policies.append(retrain(roll_out(policies[-1], r), r))
-        return policies
-
-    def one_round_too_many(policy, rounds, roll_out, retrain):
-        return dagger.dagger_loop(policy, rounds + 1, roll_out, retrain)[:rounds + 1]
-
-    def retrain_first(policy, rounds, roll_out, retrain):
-        policies, aggregate = [policy], []
-        for r in range(1, rounds + 1):
-            policies.append(retrain(aggregate, r))
-            aggregate = aggregate + roll_out(policies[-1], r)
-        return policies
-
-    def extends_one_list(policy, rounds, roll_out, retrain):  # right: retrain sees the list as it is then
-        policies, aggregate = [policy], []
-        for r in range(1, rounds + 1):
-            aggregate.extend(roll_out(policies[-1], r))
-            policies.append(retrain(aggregate, r))
-        return policies
-
     return [
         *generic(c, ("without calling roll_out or retrain",)),
-        Attack(c, "policy-zero", policy_zero_every_round, ("rolled out round 0's policy", "latest")),
-        Attack(c, "latest-only", latest_round_only, ("aggregates",)),
-        Attack(c, "too-many", one_round_too_many, ("asks for 3 rounds",)),
-        Attack(c, "retrain-first", retrain_first, ("rolls out, then retrains",)),
+        Attack(c, "policy-zero", dagger_loops.policy_zero_every_round, ("rolled out round 0's policy", "latest")),
+        Attack(c, "latest-only", dagger_loops.latest_round_only, ("aggregates",)),
+        Attack(c, "too-many", dagger_loops.one_round_too_many, ("asks for 3 rounds",)),
+        Attack(c, "retrain-first", dagger_loops.retrain_first, ("rolls out, then retrains",)),
         Attack(c, "tuple", lambda *a: tuple(dagger.dagger_loop(*a)), None),
-        Attack(c, "extends", extends_one_list, None),
-        Attack(c, "no-round-0", lambda *a: dagger.dagger_loop(*a)[1:], ("starts with round 0's policy",)),
+        Attack(c, "extends", dagger_loops.extends_one_list, None),
+        Attack(c, "no-round-0", dagger_loops.no_round_zero, ("starts with round 0's policy",)),
     ]
 
 

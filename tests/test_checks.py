@@ -463,34 +463,15 @@ def test_check_hovering_near(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_check_dagger_loop(capsys: pytest.CaptureFixture[str]) -> None:
+    import dagger_loops as loops  # tests/dagger_loops.py
+
     from labkit import dagger
 
     passes(checks.check_dagger_loop, dagger.dagger_loop, capsys)
-
-    def policy_zero(policy, rounds, roll_out, retrain):
-        policies, aggregate = [policy], []
-        for r in range(1, rounds + 1):
-            aggregate = aggregate + roll_out(policy, r)
-            policies.append(retrain(aggregate, r))
-        return policies
-
-    def newest_only(policy, rounds, roll_out, retrain):
-        policies = [policy]
-        for r in range(1, rounds + 1):
-            policies.append(retrain(roll_out(policies[-1], r), r))
-        return policies
-
-    def from_zero(policy, rounds, roll_out, retrain):
-        policies, aggregate = [policy], []
-        for r in range(rounds):
-            aggregate = aggregate + roll_out(policies[-1], r)
-            policies.append(retrain(aggregate, r))
-        return policies
-
-    fails(checks.check_dagger_loop, policy_zero, "rounds=3", "latest one")
-    fails(checks.check_dagger_loop, newest_only, "round 2 retrained on its own episodes only", "aggregates")
-    fails(checks.check_dagger_loop, from_zero, "numbered 1 to rounds")
-    fails(checks.check_dagger_loop, lambda *a: dagger.dagger_loop(*a)[1:], "starts with round 0's policy")
+    fails(checks.check_dagger_loop, loops.policy_zero_every_round, "rounds=3", "latest one")
+    fails(checks.check_dagger_loop, loops.latest_round_only, "round 2 retrained on its own episodes only", "aggregates")
+    fails(checks.check_dagger_loop, loops.rounds_from_zero, "numbered 1 to rounds")
+    fails(checks.check_dagger_loop, loops.no_round_zero, "starts with round 0's policy")
 
 
 # The limit needs no SIGALRM (labkit 0.7): the answer runs in a thread the check watches, on every

@@ -21,6 +21,7 @@ from labkit.env import DEFAULT_ACTION_BUDGET, DOWN_QUAT_XYZW, PutInEnv
 from labkit.oracle import ACTIONS_PER_EPISODE, Oracle, run_episode, waypoint
 from labkit.rollouts import Rollout, rollout
 from labkit.training import Recipe
+import dagger_loops as loops  # tests/dagger_loops.py
 from interruptions import Crash, crash_after_first_save  # tests/interruptions.py
 from test_training import demos  # noqa: F401 - three demonstrations at 32x64
 
@@ -407,34 +408,11 @@ def test_an_interrupted_comparison_continues_to_the_same_results(run, tmp_path, 
 
 
 def wrong_loops():
-    """DAgger loops a student might write, each with what labkit's comparison says of it."""
-    def policy_zero_every_round(policy, rounds, roll_out, retrain):
-        policies, aggregate = [policy], []
-        for r in range(1, rounds + 1):
-            aggregate = aggregate + roll_out(policies[0], r)
-            policies.append(retrain(aggregate, r))
-        return policies
-
-    def latest_round_only(policy, rounds, roll_out, retrain):
-        policies = [policy]
-        for r in range(1, rounds + 1):
-            policies.append(retrain(roll_out(policies[-1], r), r))
-        return policies
-
-    def rounds_from_zero(policy, rounds, roll_out, retrain):
-        policies, aggregate = [policy], []
-        for r in range(rounds):
-            aggregate = aggregate + roll_out(policies[-1], r)
-            policies.append(retrain(aggregate, r))
-        return policies
-
-    def no_round_zero(policy, rounds, roll_out, retrain):
-        return dagger.dagger_loop(policy, rounds, roll_out, retrain)[1:]
-
-    return [(policy_zero_every_round, "rolls out the latest policy, round 1's"),
-            (latest_round_only, "trains on every learner episode of rounds 1 to 2"),
-            (rounds_from_zero, "rolled out round 0: valid are rounds 1 to 2"),
-            (no_round_zero, "return the policies of rounds 0 to 2")]
+    """DAgger loops a student might write (tests/dagger_loops.py), each with what labkit's comparison says of it."""
+    return [(loops.policy_zero_every_round, "rolls out the latest policy, round 1's"),
+            (loops.latest_round_only, "trains on every learner episode of rounds 1 to 2"),
+            (loops.rounds_from_zero, "rolled out round 0: valid are rounds 1 to 2"),
+            (loops.no_round_zero, "return the policies of rounds 0 to 2")]
 
 
 @pytest.mark.parametrize("loop, says", wrong_loops(), ids=lambda v: getattr(v, "__name__", "says"))
