@@ -518,18 +518,13 @@ class AggregatedDataset(DemoDataset):
         item["attempt"] = torch.tensor(int(self.attempts[episode]), dtype=torch.int64)
         return item
 
-    def batch(self, index: np.ndarray, image_size: tuple[int, int] | None = None) -> dict[str, torch.Tensor]:
-        """As :meth:`DemoDataset.batch`; an index past ``labels`` is one of the repeats (taken modulo)."""
-        index = np.asarray(index, dtype=np.int64) % self.labels
-        frames = self.frame_index[index]
-        images = self.obs if image_size is None else self.shrunk(image_size)
-        batch = {key: torch.from_numpy(images[key][frames]) for key in OBS_KEYS[:4]}
-        batch["ee_state"] = torch.from_numpy(self.obs["ee_state"][frames[:, -1]])
-        batch["pos"] = torch.from_numpy(self.actions["action_pos"][index])
-        batch["rot"] = torch.from_numpy(self.actions["action_rot"][index])
-        batch["release"] = torch.from_numpy(self.actions["action_release"][index].astype(np.float32))
-        batch["episode"] = torch.from_numpy(self.transition_episode[index])
-        return batch
+    def _rows(self, index: np.ndarray) -> np.ndarray:
+        """:meth:`DemoDataset.batch`'s rows: an index past ``labels`` is one of the repeats (taken modulo)."""
+        return np.asarray(index, dtype=np.int64) % self.labels
+
+    def _episodes_of(self, rows: np.ndarray) -> np.ndarray:
+        """Episodes have different lengths here: each row's episode is looked up."""
+        return self.transition_episode[rows]
 
     def with_frames(self, frames: int) -> "AggregatedDataset":
         """The same data stacking ``frames`` observations (shares the arrays)."""

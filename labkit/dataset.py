@@ -124,7 +124,7 @@ class DemoDataset(Dataset):
         (:meth:`shrunk`: RGB float32 area averages, masks uint8); ``ee_state`` (B, 2) float32;
         ``pos`` (B, 3) metres, ``rot`` (B, 4), ``release`` (B,) float32; ``episode`` (B,) int64.
         """
-        index = np.asarray(index, dtype=np.int64)
+        index = self._rows(index)
         frames = self.frame_index[index]  # (B, n) observation ids, the last one the action was taken in
         images = self.obs if image_size is None else self.shrunk(image_size)
         batch = {key: torch.from_numpy(images[key][frames]) for key in OBS_KEYS[:4]}
@@ -132,8 +132,16 @@ class DemoDataset(Dataset):
         batch["pos"] = torch.from_numpy(self.actions["action_pos"][index])
         batch["rot"] = torch.from_numpy(self.actions["action_rot"][index])
         batch["release"] = torch.from_numpy(self.actions["action_release"][index].astype(np.float32))
-        batch["episode"] = torch.from_numpy(index // ACTIONS_PER_EPISODE)
+        batch["episode"] = torch.from_numpy(self._episodes_of(index))
         return batch
+
+    def _rows(self, index: np.ndarray) -> np.ndarray:
+        """The transitions ``index`` names, as int64 rows of the arrays (a subclass may map them)."""
+        return np.asarray(index, dtype=np.int64)
+
+    def _episodes_of(self, rows: np.ndarray) -> np.ndarray:
+        """The episode of each transition row: four rows per episode here."""
+        return rows // ACTIONS_PER_EPISODE
 
     def shrunk(self, image_size: tuple[int, int]) -> dict[str, np.ndarray]:
         """Every observation shrunk to ``image_size`` as a policy shrinks it (computed once, then kept).
