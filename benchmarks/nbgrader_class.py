@@ -149,18 +149,6 @@ def make_course(root: Path, notebooks: list[Path], cell_timeout_s: int) -> None:
         nbformat.write(nb, root / "source" / path.stem / path.name)
 
 
-def answers_of(instructor: nbformat.NotebookNode) -> dict[str, str]:
-    """grade_id: source of each answer cell, in notebook order."""
-    roles = coursekit.nbgrader_cell_metadata(instructor)
-    return {meta["grade_id"]: cell.source for cell, meta in zip(instructor.cells, roles) if meta and meta["solution"]}
-
-
-def tests_of(instructor: nbformat.NotebookNode) -> dict[str, float]:
-    """grade_id: points of each autograded test cell."""
-    return {meta["grade_id"]: meta["points"] for meta in coursekit.nbgrader_cell_metadata(instructor)
-            if meta and meta["grade"]}
-
-
 def _replace_stubs(source: str, lines: tuple[str, ...]) -> str:
     """A student copy's answer cell with each ``raise NotImplementedError(...)`` stub replaced by ``lines``."""
     out = []
@@ -175,7 +163,7 @@ def _replace_stubs(source: str, lines: tuple[str, ...]) -> str:
 
 def submission(kind: str, instructor: nbformat.NotebookNode, release: nbformat.NotebookNode) -> nbformat.NotebookNode:
     """The notebook a student of ``kind`` hands in: nbgrader's release with answer cells filled in."""
-    answers = answers_of(instructor)
+    answers = coursekit.answer_sources(instructor)
     first = next(iter(answers))
     filled = {"instructor": answers, "untouched": {}, "partial": {first: answers[first]}}.get(kind)
     nb = nbformat.from_dict(json.loads(json.dumps(release)))  # a deep copy
@@ -194,8 +182,8 @@ def submission(kind: str, instructor: nbformat.NotebookNode, release: nbformat.N
 
 def expected_scores(kind: str, instructor: nbformat.NotebookNode) -> dict[str, float]:
     """grade_id: the points ``kind`` should get (its first exercise's test is ``test_<first answer>``)."""
-    tests = tests_of(instructor)
-    first_test = f"test_{next(iter(answers_of(instructor)))}"
+    tests = coursekit.points_of_tests(instructor)
+    first_test = f"test_{next(iter(coursekit.answer_sources(instructor)))}"
     if kind == "instructor":
         return dict(tests)
     if kind == "untouched":
@@ -344,7 +332,7 @@ def grade_class(root: Path, notebooks: list[Path], submissions: int, workers: in
             if not of_kind:
                 continue
             expected = expected_scores(kind, instructor)
-            kinds[kind] = {"expected": sum(expected.values()), "max": sum(tests_of(instructor).values()),
+            kinds[kind] = {"expected": sum(expected.values()), "max": sum(coursekit.points_of_tests(instructor).values()),
                            "got": dict(Counter(f"{sum(r['scores'].values()):g}" if r["scores"] is not None
                                                else "none" for r in of_kind)),
                            "unexpected": [r["student"] for r in of_kind if r["scores"] != expected],

@@ -181,18 +181,6 @@ def _answered(release: nbformat.NotebookNode, answers: dict[str, str]) -> nbform
     return nb
 
 
-def _answers(instructor: nbformat.NotebookNode) -> dict[str, str]:
-    """grade_id: source of each answer cell of an instructor notebook, in notebook order."""
-    metadata = coursekit.nbgrader_cell_metadata(instructor)
-    return {meta["grade_id"]: cell.source for cell, meta in zip(instructor.cells, metadata) if meta and meta["solution"]}
-
-
-def _tests(instructor: nbformat.NotebookNode) -> dict[str, int]:
-    """grade_id: points of each autograded test cell of an instructor notebook."""
-    return {meta["grade_id"]: meta["points"] for meta in coursekit.nbgrader_cell_metadata(instructor)
-            if meta and meta["grade"]}
-
-
 def _scores(course: Path, student: str) -> dict[str, float]:
     """grade_id: the score the gradebook holds for ``student``'s notebook 01; fails if it needs a human."""
     with gradebook(course) as gb:
@@ -213,7 +201,7 @@ def autograded(course: Path) -> dict[str, dict[str, int]]:
     name = f"{AUTOGRADED}.ipynb"
     instructor = nbformat.read(course / "source" / AUTOGRADED / name, as_version=4)
     release = nbformat.read(course / "release" / AUTOGRADED / name, as_version=4)
-    answers, tests = _answers(instructor), _tests(instructor)
+    answers, tests = coursekit.answer_sources(instructor), coursekit.points_of_tests(instructor)
     first, second, *_, homework = answers
     wrong = answers[second].split("### BEGIN SOLUTION")[0] + "return None\n"
     no_gap = answers[homework].split("### BEGIN SOLUTION")[0] + "return 0.0, tuple(env.items[:2])\n"

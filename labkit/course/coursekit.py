@@ -56,6 +56,8 @@ __all__ = [
     "strip_solutions",
     "nbgrader_cell_metadata",
     "add_nbgrader_metadata",
+    "answer_sources",
+    "points_of_tests",
     "configure_nbgrader",
     "hide_hidden_tests",
     "hidden_test_lines",
@@ -297,6 +299,18 @@ def nbgrader_cell_metadata(nb: NotebookNode) -> list[dict[str, Any] | None]:
             owners[meta["grade_id"]] = index
         roles.append(meta)
     return roles
+
+
+def answer_sources(nb: NotebookNode) -> dict[str, str]:
+    """grade_id: source of each answer cell of an instructor notebook, in notebook order (its roles as
+    :func:`nbgrader_cell_metadata` computes them)."""
+    roles = nbgrader_cell_metadata(nb)
+    return {meta["grade_id"]: cell.source for cell, meta in zip(nb.cells, roles) if meta and meta["solution"]}
+
+
+def points_of_tests(nb: NotebookNode) -> dict[str, int]:
+    """grade_id: points of each autograded test cell of an instructor notebook, in notebook order."""
+    return {meta["grade_id"]: meta["points"] for meta in nbgrader_cell_metadata(nb) if meta and meta["grade"]}
 
 
 def add_nbgrader_metadata(nb: NotebookNode) -> bool:
