@@ -708,14 +708,17 @@ def _open_state(out: Path, identity: dict[str, Any]) -> dict[str, Any] | None:
 
 
 def _demos(out: Path, scale: Scale, n: int, workers: int) -> tuple[DemoDataset, float]:
-    """The folder's demonstrations (collected up to ``n``, or more if it holds more) and the seconds spent."""
+    """The folder's demonstrations (collected up to ``n``, or more if it holds more) and the seconds spent collecting."""
     folder = out / "demos"
     recipe = get_recipe(scale.recipe)
     if (folder / "meta.json").exists():
         n = max(n, int(read_meta(folder)["n"]))  # n may grow, never shrink
     data = collect_demos(folder, n, seed=scale.seed, workers=workers, task=scale.task,
                          image_size=recipe.observation_size)
-    return data.with_frames(get_config(scale.config).frames), float(data.summary.seconds)
+    # a call that found every demonstration on disk collected nothing: it adds no seconds (and so a run
+    # that reads a finished folder, or refuses a wrong loop, leaves state.json as it was)
+    seconds = float(data.summary.seconds) if data.summary.new_attempts else 0.0
+    return data.with_frames(get_config(scale.config).frames), seconds
 
 
 def _repeat(scale: Scale, labels: int) -> int:
