@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from labkit import geometry
 from labkit.atomic import write_text
 from labkit.catalog import CONTAINER_SHAPES, OBJECT_SHAPES, RGBA
 from labkit.kinematics import SUCTION_TOOL_LENGTH_M, UR5_DH
@@ -115,7 +116,8 @@ def _prism_obj(polygon: np.ndarray, height: float) -> str:
 def _star_polygon(outer_m: float, inner_m: float, points: int = 5) -> np.ndarray:
     angles = np.arange(2 * points) * np.pi / points + np.pi / 2
     radii = np.where(np.arange(2 * points) % 2 == 0, outer_m, inner_m)
-    return np.stack([radii * np.cos(angles), radii * np.sin(angles)], axis=1)
+    cos, sin = geometry.cos_sin(angles)
+    return np.stack([radii * cos, radii * sin], axis=1)
 
 
 # --------------------------------------------------------------------------- shapes
@@ -168,8 +170,8 @@ def _object_shape(shape: str, w: _Writer) -> tuple[ShapeInfo, list[str], list[st
         h, centre_r, petal_r, ring = 0.025, 0.012, 0.011, 0.017
         pieces = [_cylinder(centre_r, h, (0, 0, h / 2))]
         for k in range(5):
-            a = 2 * np.pi * k / 5 + np.pi / 2
-            pieces.append(_cylinder(petal_r, h, (ring * np.cos(a), ring * np.sin(a), h / 2)))
+            a = 2 * math.pi * k / 5 + math.pi / 2
+            pieces.append(_cylinder(petal_r, h, (ring * math.cos(a), ring * math.sin(a), h / 2)))
         return ShapeInfo(shape, radius_m=ring + petal_r, height_m=h), pieces, None
     raise ValueError(f"unknown object shape {shape!r}; valid: {', '.join(OBJECT_SHAPES)}")
 
@@ -240,7 +242,7 @@ def _item_urdf(name: str, pieces: list[str], visual: list[str] | None, rgba, mas
 
 def _rpy_aligning_z(v: np.ndarray) -> tuple[float, float, float]:
     """Roll-pitch-yaw that turns the z axis onto direction ``v`` (for cylinders)."""
-    v = v / np.linalg.norm(v)
+    v = v / geometry.norm(v)
     pitch = math.atan2(math.hypot(v[0], v[1]), v[2])
     yaw = math.atan2(v[1], v[0])
     return (0.0, pitch, yaw)
@@ -254,8 +256,8 @@ def _ur5_urdf() -> str:
     for i, (d, a, _alpha) in enumerate(UR5_DH):
         bone = np.array([a, 0.0, d])
         pieces = [_cylinder(housing_r[i], 0.11, (0, 0, 0))]
-        if np.linalg.norm(bone) > 1e-9:
-            pieces.append(_cylinder(housing_r[i] * 0.7, float(np.linalg.norm(bone)), bone / 2, _rpy_aligning_z(bone)))
+        if geometry.norm(bone) > 1e-9:
+            pieces.append(_cylinder(housing_r[i] * 0.7, geometry.norm(bone), bone / 2, _rpy_aligning_z(bone)))
         parts.append(_link(f"link{i + 1}", pieces, grey, 2.0 if i < 3 else 1.0, 0.05))
     # joint i+1 sits where DH frame i ends: translate (a_i, 0, d_i), then roll alpha_i
     origins = [((0, 0, 0), (0, 0, 0))] + [((a, 0, d), (alpha, 0, 0)) for d, a, alpha in UR5_DH[:-1]]

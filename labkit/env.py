@@ -16,6 +16,7 @@ off and drops what it holds at the end of the move.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import re
 from dataclasses import dataclass
@@ -26,7 +27,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from labkit import catalog, tasks
+from labkit import catalog, geometry, tasks
 from labkit.argcheck import is_int, positive_int, seed_int, shown
 from labkit.assets import TABLE_X_RANGE_M, TABLE_Y_RANGE_M, AssetLibrary, ShapeInfo, asset_library
 from labkit.catalog import Instruction, Item
@@ -165,7 +166,7 @@ def validate_action(action: Any) -> tuple[np.ndarray, np.ndarray, bool]:
         ranges = ", ".join(f"{a} in [{lo:g}, {hi:g}]" for a, lo, hi in zip("xyz", low, high))
         raise ActionError(f"pos {np.round(pos, 4).tolist()} is outside the workspace ({ranges} metres)")
     quat = _action_vector(action["rot"], 4, "rot")
-    norm = float(np.linalg.norm(quat))
+    norm = geometry.norm(quat)
     if norm < 1e-6:
         raise ActionError("rot is a zero quaternion; give (x, y, z, w) with a non-zero norm, e.g. (1, 0, 0, 0)")
     release = np.asarray(action["release"])
@@ -189,7 +190,7 @@ def _action_vector(value: Any, size: int, name: str) -> np.ndarray:
 def to_container_frame(obj_pos: np.ndarray, container_pos: np.ndarray, container_quat: np.ndarray) -> np.ndarray:
     """An object's base point seen from the container: x, y along its sides, z up from its base."""
     rot = np.array(p.getMatrixFromQuaternion(container_quat)).reshape(3, 3)
-    return rot.T @ (np.asarray(obj_pos, dtype=float) - np.asarray(container_pos, dtype=float))
+    return geometry.matmul(rot.T, np.asarray(obj_pos, dtype=float) - np.asarray(container_pos, dtype=float))
 
 
 def rests_inside(local_pos: np.ndarray, inner_half_extent_m: tuple[float, float], floor_m: float,
@@ -223,7 +224,7 @@ def rejection_layout(items: list[Item], radii_m: list[float], rng: np.random.Gen
         for _ in range(PLACEMENT_TRY_BUDGET):
             x, y = rng.uniform(PLACEMENT_ZONE_M[:, 0], PLACEMENT_ZONE_M[:, 1])
             clear = all(
-                np.hypot(x - q[1], y - q[2]) >= radii_m[k] + radii_m[j] + PLACEMENT_GAP_M
+                geometry.norm((x - q[1], y - q[2])) >= radii_m[k] + radii_m[j] + PLACEMENT_GAP_M
                 for j, q in enumerate(placed) if q is not None
             )
             if clear:
@@ -354,7 +355,7 @@ def build_scene(client: int, assets: AssetLibrary, layout: list[Placement]) -> S
     )
     p.setGravity(0, 0, -9.81, physicsClientId=c)
     p.loadURDF(str(assets.table_urdf), useFixedBase=True, physicsClientId=c)
-    base_quat = p.getQuaternionFromEuler([0, 0, np.arctan2(ROBOT_BASE_POSE[1, 0], ROBOT_BASE_POSE[0, 0])])
+    base_quat = p.getQuaternionFromEuler([0, 0, math.atan2(ROBOT_BASE_POSE[1, 0], ROBOT_BASE_POSE[0, 0])])
     robot = p.loadURDF(str(assets.robot_urdf), ROBOT_BASE_POSE[:3, 3], base_quat, useFixedBase=True, physicsClientId=c)
     items = {}
     for item, x, y, yaw in layout:
@@ -547,7 +548,7 @@ class PutInEnv(gym.Env):
             self._settle()
             steps += SETTLE_STEPS
         tip = np.array(p.getLinkState(self._robot, self._tip_link, physicsClientId=self._client)[4])
-        pos_error = float(np.linalg.norm(tip - pos))
+        pos_error = geometry.norm(tip - pos)
         failure = self._left_table()
         success = failure is None and self.is_success()
         terminated = success or failure is not None
@@ -632,7 +633,7 @@ class PutInEnv(gym.Env):
         pos, quat = self.item_pose(item)
         info = self.shape_info(item)
         rot = np.array(p.getMatrixFromQuaternion(quat)).reshape(3, 3)
-        return pos + rot @ np.array([*info.grasp_offset_m, info.height_m])
+        return pos + geometry.matmul(rot, np.array([*info.grasp_offset_m, info.height_m]))
 
     def drop_point(self, container: Item, held: Item, clearance_m: float = 0.02) -> np.ndarray:
         """Where the tip releases ``held`` so it falls ``clearance_m`` onto the container's floor."""

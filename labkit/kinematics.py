@@ -4,14 +4,19 @@ One table (:data:`UR5_DH`) drives both the URDF that :mod:`labkit.assets` writes
 and the inverse kinematics the simulator uses, so the two can never disagree.
 The IK is damped least squares in plain numpy: deterministic, a few
 milliseconds, and it reports how close it got instead of hanging on an
-unreachable pose.
+unreachable pose. Its products, norms, solves and angles go through
+:mod:`labkit.geometry`, so the same target gives the same joints, bit for bit,
+on every CPU (no BLAS kernel or SIMD dispatch in the loop).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from labkit import geometry
 
 #: Universal Robots' DH table for the UR5 (metres, radians): per joint d, a, alpha.
 UR5_DH: tuple[tuple[float, float, float], ...] = (
@@ -43,7 +48,7 @@ ROBOT_BASE_POSE = np.array(
 
 
 def _dh_matrix(theta: float, d: float, a: float, alpha: float) -> np.ndarray:
-    ct, st, ca, sa = np.cos(theta), np.sin(theta), np.cos(alpha), np.sin(alpha)
+    ct, st, ca, sa = math.cos(theta), math.sin(theta), math.cos(alpha), math.sin(alpha)
     return np.array(
         [
             [ct, -st * ca, st * sa, a * ct],
@@ -58,10 +63,10 @@ def _joint_frames(joints: np.ndarray) -> list[np.ndarray]:
     """Poses of the base, of each DH frame 1..6 and of the tip (8 matrices)."""
     frames = [ROBOT_BASE_POSE.copy()]
     for theta, (d, a, alpha) in zip(joints, UR5_DH):
-        frames.append(frames[-1] @ _dh_matrix(theta, d, a, alpha))
+        frames.append(geometry.matmul(frames[-1], _dh_matrix(theta, d, a, alpha)))
     tool = np.eye(4)
     tool[2, 3] = SUCTION_TOOL_LENGTH_M
-    frames.append(frames[-1] @ tool)
+    frames.append(geometry.matmul(frames[-1], tool))
     return frames
 
 
@@ -72,7 +77,8 @@ def forward_kinematics(joints: np.ndarray) -> np.ndarray:
 
 def quat_to_matrix(quat_xyzw: np.ndarray) -> np.ndarray:
     """3×3 rotation of a quaternion in PyBullet's (x, y, z, w) order."""
-    x, y, z, w = np.asarray(quat_xyzw, dtype=float) / np.linalg.norm(quat_xyzw)
+    quat = np.asarray(quat_xyzw, dtype=float)
+    x, y, z, w = (float(q) for q in quat / geometry.norm(quat))
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
@@ -84,16 +90,18 @@ def quat_to_matrix(quat_xyzw: np.ndarray) -> np.ndarray:
 
 def _rotation_error(target: np.ndarray, current: np.ndarray) -> np.ndarray:
     """Axis-angle vector that rotates ``current`` onto ``target`` (both 3×3)."""
-    delta = target @ current.T
-    angle = np.arccos(np.clip((np.trace(delta) - 1.0) / 2.0, -1.0, 1.0))
+    delta = geometry.matmul(target, current.T)
+    trace = float(delta[0, 0]) + float(delta[1, 1]) + float(delta[2, 2])
+    angle = math.acos(min(1.0, max(-1.0, (trace - 1.0) / 2.0)))
     axis = np.array([delta[2, 1] - delta[1, 2], delta[0, 2] - delta[2, 0], delta[1, 0] - delta[0, 1]])
-    norm = np.linalg.norm(axis)
+    norm = geometry.norm(axis)
     if norm < 1e-9:
         if angle < 1e-6:
             return np.zeros(3)
-        # A half turn: the axis is the eigenvector of delta with eigenvalue 1.
-        w, v = np.linalg.eigh((delta + delta.T) / 2.0)
-        return np.pi * v[:, np.argmax(w)]
+        # A half turn: delta = 2 a a^T - I, so (delta + I) / 2 = a a^T; its largest column is a multiple of a.
+        outer = (delta + delta.T) / 4.0 + np.eye(3) / 2.0
+        column = outer[:, int(np.argmax(np.diag(outer)))]
+        return math.pi * column / geometry.norm(column)
     return axis / norm * angle
 
 
@@ -104,7 +112,7 @@ def _jacobian(joints: np.ndarray) -> np.ndarray:
     jacobian = np.empty((6, 6))
     for j in range(6):
         axis, origin = frames[j][:3, 2], frames[j][:3, 3]
-        jacobian[:3, j] = np.cross(axis, tip - origin)
+        jacobian[:3, j] = geometry.cross(axis, tip - origin)
         jacobian[3:, j] = axis
     return jacobian
 
@@ -124,17 +132,18 @@ def _solve(pos, target_rot, start, iteration_budget, pos_tolerance_m, rot_tolera
     for iteration in range(1, iteration_budget + 1):
         pose = forward_kinematics(joints)
         error = np.concatenate([pos - pose[:3, 3], _rotation_error(target_rot, pose[:3, :3])])
-        if np.linalg.norm(error[:3]) < pos_tolerance_m and np.linalg.norm(error[3:]) < rot_tolerance_rad:
+        if geometry.norm(error[:3]) < pos_tolerance_m and geometry.norm(error[3:]) < rot_tolerance_rad:
             break
         jacobian = _jacobian(joints)
-        step = jacobian.T @ np.linalg.solve(jacobian @ jacobian.T + damping**2 * np.eye(6), error)
+        damped = geometry.matmul(jacobian, jacobian.T) + damping**2 * np.eye(6)
+        step = geometry.matmul(jacobian.T, geometry.solve(damped, error))
         step *= min(1.0, IK_MAX_STEP_RAD / max(np.max(np.abs(step)), 1e-12))
         joints = np.clip(joints + step, JOINT_LIMITS_RAD[:, 0], JOINT_LIMITS_RAD[:, 1])
     pose = forward_kinematics(joints)
     return IKResult(
         joints=joints,
-        pos_error_m=float(np.linalg.norm(pos - pose[:3, 3])),
-        rot_error_rad=float(np.linalg.norm(_rotation_error(target_rot, pose[:3, :3]))),
+        pos_error_m=geometry.norm(pos - pose[:3, 3]),
+        rot_error_rad=geometry.norm(_rotation_error(target_rot, pose[:3, :3])),
         iterations=iteration,
     )
 
@@ -142,7 +151,7 @@ def _solve(pos, target_rot, start, iteration_budget, pos_tolerance_m, rot_tolera
 def facing_seed(pos: np.ndarray) -> np.ndarray:
     """An elbow-up, tool-down configuration whose shoulder faces ``pos``: a good IK start."""
     seed = np.array([0.0, -0.5, 0.5, -0.5, -0.5, 0.0]) * np.pi
-    seed[0] = np.arctan2(pos[1], pos[0])
+    seed[0] = math.atan2(float(pos[1]), float(pos[0]))
     return seed
 
 

@@ -16,6 +16,7 @@ so demonstrations cover a little more than one exact path.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -49,7 +50,7 @@ QUICK_EPISODES = 40
 def yaw_quat(yaw_rad: float) -> np.ndarray:
     """The tip pointing straight down, turned ``yaw_rad`` about the vertical (x, y, z, w)."""
     # a turn about world z composed with the half turn about x that points the tip down
-    return np.array([np.cos(yaw_rad / 2.0), np.sin(yaw_rad / 2.0), 0.0, 0.0])
+    return np.array([math.cos(yaw_rad / 2.0), math.sin(yaw_rad / 2.0), 0.0, 0.0])
 
 
 class Oracle:
@@ -136,7 +137,7 @@ def describe_action(action: dict[str, Any]) -> str:
     """One line for people: the tip target in metres, its yaw in degrees, and the release flag."""
     x, y, z = np.asarray(action["pos"], dtype=float)
     rot = np.asarray(action["rot"], dtype=float)
-    yaw_deg = np.degrees(2.0 * np.arctan2(rot[1], rot[0]))  # the oracle's tips point down (yaw_quat)
+    yaw_deg = math.degrees(2.0 * math.atan2(rot[1], rot[0]))  # the oracle's tips point down (yaw_quat)
     return f"pos ({x:.3f}, {y:.3f}, {z:.3f}) m, yaw {yaw_deg:+.1f} deg, release {int(action['release'])}"
 
 

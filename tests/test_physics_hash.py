@@ -1,4 +1,4 @@
-"""Same physics on every pybullet build: seeded oracle episodes hash to the bytes stored in the repo.
+"""Same physics on every pybullet build and every CPU: seeded oracle episodes hash to the stored bytes.
 
 Why: requirements.txt installs the official ``pybullet`` where it has a wheel (Linux x86_64,
 Python 3.10/3.11) and the ``pybullet-arm64`` fork elsewhere. Both provide the same ``pybullet``
@@ -6,6 +6,12 @@ module; this test holds them to the same episodes, bit for bit — every observa
 RGB and masks, ee_state), every action and every outcome — so that stored notebook outputs and
 datasets mean the same thing on every student's machine. CI runs it on Python 3.11 (the official
 build) and 3.12 (the fork).
+
+Same bytes on every x86-64 CPU too: the simulator's own geometry (kinematics, poses, waypoints,
+meshes) goes through :mod:`labkit.geometry`, never through BLAS or numpy's SIMD-dispatched
+transcendentals, whose kernels differ by CPU. :func:`test_the_simulator_calls_no_cpu_dependent_numpy`
+keeps it so, and :func:`test_the_hashes_hold_with_numpy_dispatch_turned_down` re-hashes episodes with
+numpy's SIMD dispatch turned off, as a CPU without those instructions runs them.
 
 The episodes: :data:`EPISODES` (50), with 0–4 distractors, random, look-alike and mixed
 distractors, the template, seen and held-out wordings. If a build ever differs, the test names the
@@ -15,8 +21,11 @@ stored hashes with ``python tests/test_physics_hash.py --write`` and say why in 
 
 from __future__ import annotations
 
+import ast
 import hashlib
 import json
+import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -98,6 +107,49 @@ def test_the_episodes_cover_crowds_lookalikes_and_held_out_wordings():
     assert {"random", "lookalike", "mixed"} <= {s for _, s, _, _ in EPISODES}
     assert "held-out" in {w for *_, w, _ in EPISODES}
     assert len({seed for *_, seed in EPISODES}) == len(EPISODES)
+
+
+#: The modules that decide an episode's bytes (scene, physics inputs, oracle, meshes).
+SIMULATOR_MODULES = ("env", "kinematics", "oracle", "assets", "tasks", "catalog", "episodes", "rollouts", "geometry")
+#: numpy calls whose result can depend on the CPU: BLAS/LAPACK, and float kernels numpy dispatches
+#: per instruction set (AVX-512 SVML among them); labkit.geometry and math do these the same everywhere.
+CPU_DEPENDENT_NUMPY = {
+    "dot", "matmul", "vdot", "inner", "outer", "einsum", "tensordot", "cross", "linalg",
+    "sin", "cos", "tan", "arcsin", "arccos", "arctan", "arctan2", "sinh", "cosh", "tanh", "hypot",
+    "exp", "exp2", "expm1", "log", "log2", "log10", "log1p", "power", "cbrt", "sum", "mean", "prod",
+}
+#: Every numpy dispatch group numpy 2.4 names above its x86-64 baseline (those this CPU lacks are ignored).
+NUMPY_DISPATCH_GROUPS = "X86_V3 X86_V4 AVX512_ICL AVX512_SPR"
+
+
+def _cpu_dependent_calls(module: str) -> list[str]:
+    tree = ast.parse((Path(__file__).parents[1] / "labkit" / f"{module}.py").read_text(encoding="utf-8"))
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.BinOp) and isinstance(node.op, ast.MatMult):
+            found.append(f"labkit/{module}.py:{node.lineno} '@'")
+        if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id == "np"
+                and node.attr in CPU_DEPENDENT_NUMPY):
+            found.append(f"labkit/{module}.py:{node.lineno} np.{node.attr}")
+    return found
+
+
+def test_the_simulator_calls_no_cpu_dependent_numpy():
+    found = [call for module in SIMULATOR_MODULES for call in _cpu_dependent_calls(module)]
+    assert not found, ("these calls can give other bits on another CPU (BLAS kernels, SIMD-dispatched float "
+                       "functions); use labkit.geometry or math instead: " + ", ".join(found))
+
+
+def test_the_hashes_hold_with_numpy_dispatch_turned_down():
+    episodes = EPISODES[::5]  # one in five, from every group
+    code = ("import json, sys; sys.path.insert(0, 'tests'); import test_physics_hash as t; "
+            f"print(json.dumps([t.episode_hash(*e) for e in {episodes!r}]))")
+    env = {**os.environ, "NPY_DISABLE_CPU_FEATURES": NUMPY_DISPATCH_GROUPS}
+    done = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).parents[1], env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    stored = json.loads(STORED.read_text())["episodes"]
+    assert json.loads(done.stdout.splitlines()[-1]) == [stored[_key(*e)] for e in episodes]
 
 
 if __name__ == "__main__":
