@@ -29,7 +29,7 @@ HEAVY_PACKAGES = ("torch", "nbformat", "ipywidgets", "matplotlib")
 #: analysis, success statistics): none of them may pull torch in (about 450 MiB per worker).
 TORCH_FREE = ("labkit", "labkit.env", "labkit.rollouts", "labkit.oracle", "labkit.episodes", "labkit.catalog",
               "labkit.tasks", "labkit.kinematics", "labkit.assets", "labkit.atomic", "labkit.demos", "labkit.shards",
-              "labkit.demofolder", "labkit.failures", "labkit.stats")
+              "labkit.demofolder", "labkit.failures", "labkit.stats", "labkit.folderlock")
 SUBPROCESS_TIMEOUT_S = 120
 
 
