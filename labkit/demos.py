@@ -9,7 +9,9 @@ order**. That definition is what makes the data independent of how it was comput
   the N-th success; those are discarded);
 * a run that stops (Ctrl-C, SIGTERM, a kill, a crash, ``max_attempts``) and is started again on
   the same folder only runs the attempts that are not on disk yet, and ends with exactly the data
-  an uninterrupted run keeps. Workers end with the process that started them, however it ends.
+  an uninterrupted run keeps. Workers end with the process that started them, however it ends;
+* two runs on one folder at once (two notebooks, two terminals) take turns: the second waits for
+  the folder's lock (:mod:`labkit.folderlock`), then resumes and finds nothing left to do.
 
 Every file is written to a temporary name and moved into place with ``os.replace``, so a crash
 loses at most the episodes in flight. The on-disk format is described in ``data/README.md``;
@@ -59,6 +61,7 @@ from labkit.demofolder import (
 )
 from labkit.env import RENDERER, PutInEnv, _check_env_settings
 from labkit.episodes import EPISODE_GLOB, EPISODE_RE, episode_path, episode_seed
+from labkit.folderlock import folder_lock, is_bookkeeping, remove_stale_temporaries
 from labkit.progress import note, progress
 from labkit.rollouts import FORMAT_VERSION, OBSERVATIONS_PER_EPISODE
 from labkit.tasks import TASK_DEFAULTS, Task, resolve_task
@@ -174,17 +177,21 @@ def _kept_on_disk(folder: Path) -> set[int]:
     return {int(m.group(1)) for f in folder.glob(EPISODE_GLOB) if (m := EPISODE_RE.match(f.name))}
 
 
-def _is_temporary(path: Path) -> bool:
-    """A temporary file of :func:`labkit.atomic.atomic_write` (``.<name>.<pid>.<random>.tmp``)."""
-    return path.name.startswith(".") and path.name.endswith(".tmp") and not path.is_dir()
+def _refuse_a_foreign_folder(folder: Path) -> None:
+    """A folder that holds files but no meta.json is not a demonstration folder: refused (before its lock file is made)."""
+    if folder.is_dir() and not os.path.lexists(folder / META_FILE) and any(
+            not is_bookkeeping(entry) for entry in folder.iterdir()):
+        raise FileExistsError(f"{folder} is not empty and has no {META_FILE}: not a demonstration folder; "
+                              "give an empty or new folder")
 
 
-def _remove_stale_temporaries(folder: Path) -> None:
-    """Temporary files of writes a crash or a kill interrupted (never visible under a real name)."""
-    for tmp in folder.glob(".*.tmp"):
-        if _is_temporary(tmp):
-            with contextlib.suppress(FileNotFoundError):
-                tmp.unlink()
+@contextlib.contextmanager
+def _writing(folder: Path) -> Iterator[None]:
+    """The output folder made (or refused, untouched) and its lock held: one run at a time writes it."""
+    make_output_folder(folder)  # (its checks say what is wrong with a path that is no folder to write)
+    _refuse_a_foreign_folder(folder)
+    with folder_lock(folder, "demonstration folder"):
+        yield
 
 
 # --------------------------------------------------------------------------- collection
@@ -408,7 +415,8 @@ def collect(path: str | Path, n: int, seed: int = 0, workers: int = 1,
     Args:
         path: the dataset folder (created if missing). A folder that already holds data
             collected with the same settings is resumed; other settings raise
-            :class:`SettingsMismatchError` naming each setting that differs.
+            :class:`SettingsMismatchError` naming each setting that differs. While another process
+            collects into it, this call waits for that one (saying so on stderr), then resumes.
         n: how many successful episodes to keep (growing ``n`` on a finished folder extends it).
         seed: attempt k uses :func:`episode_seed` (seed, k) for the scene and the oracle's noise.
         workers: processes rolling out attempts; the kept data does not depend on it. They do
@@ -444,7 +452,7 @@ def collect(path: str | Path, n: int, seed: int = 0, workers: int = 1,
         return (f"collect: stopped by SIGTERM, {len(plan_kept)} of {share} demos kept in {folder}; the workers are "
                 "stopped and the files on disk are whole: run the same command again to resume")
 
-    with _sigterm_ends_the_run(stopped):
+    with _sigterm_ends_the_run(stopped), _writing(folder):
         meta, episodes, failed = _open_folder(folder, settings, int(n), (index, count))
         kept = set(episodes)
         start = time.perf_counter()
@@ -474,7 +482,7 @@ def collect(path: str | Path, n: int, seed: int = 0, workers: int = 1,
         finally:
             decisions.close()  # stops the workers (attempts past the last success are not waited for)
             bar.close()
-            _remove_stale_temporaries(folder)  # of a worker stopped mid-write (all are stopped now)
+            remove_stale_temporaries(folder)  # of a worker stopped mid-write (all are stopped now)
         complete = _finish(folder, meta, plan_kept, share, kept, failed, int(seed))
     summary = CollectionSummary(
         path=str(path), n=share, kept=len(plan_kept), failed=sum(1 for k in failed if k < next_attempt),
@@ -490,14 +498,14 @@ def collect(path: str | Path, n: int, seed: int = 0, workers: int = 1,
 
 def _open_folder(folder: Path, settings: dict[str, Any], n: int,
                  shard: tuple[int, int]) -> tuple[dict[str, Any], dict[int, Path], dict[int, str]]:
-    """Make or reopen a dataset folder for these settings: its meta (written, marked unfinished), episode files, failures.
+    """Reopen a dataset folder, made and locked (:func:`_writing`), for these settings: its meta (written, marked
+    unfinished), episode files, failures.
 
     A folder of other settings, of a larger ``n``, of another shard, that is not a dataset, or whose
-    files are not what labkit writes is refused with an error naming what differs; stale
-    temporaries of a killed run are removed. Missing episodes of a folder marked complete are not
-    an error here: resuming re-collects them.
+    files are not what labkit writes is refused with an error naming what differs (the stale
+    temporaries of a killed run went when the lock was taken). Missing episodes of a folder marked
+    complete are not an error here: resuming re-collects them.
     """
-    make_output_folder(folder)
     meta_path = folder / META_FILE
     episodes: dict[int, Path] = {}
     failed: dict[int, str] = {}
@@ -516,10 +524,8 @@ def _open_folder(folder: Path, settings: dict[str, Any], n: int,
                                         f"for shard {_shard_text(shard)}; use a folder per shard")
         contents = read_folder(folder, old)
         episodes, failed = dict(contents.episodes), dict(contents.failed)
-    elif any(not _is_temporary(entry) for entry in folder.iterdir()):
-        raise FileExistsError(f"{folder} is not empty and has no {META_FILE}: not a demonstration folder; "
-                              "give an empty or new folder")
-    _remove_stale_temporaries(folder)
+    else:
+        _refuse_a_foreign_folder(folder)  # again, now that no other run writes it
     meta = {"settings": settings, "n": n, "labkit_version": __version__}
     if shard[1] > 1:
         meta["shard"] = list(shard)
@@ -606,4 +612,4 @@ def _discard_beyond(folder: Path, last: int, kept: set[int], failed: dict[int, s
             episode_path(folder, k).unlink(missing_ok=True)
     if any(k > last for k in failed):
         write_failed(folder, {k: v for k, v in failed.items() if k <= last}, seed)
-    _remove_stale_temporaries(folder)
+    remove_stale_temporaries(folder)

@@ -18,6 +18,7 @@ in a job array, then ``python -m labkit collect --merge shards/* --out data/demo
 
 from __future__ import annotations
 
+import filecmp
 import os
 import shutil
 from pathlib import Path
@@ -35,6 +36,7 @@ from labkit.demofolder import (
 )
 from labkit.demos import SettingsMismatchError, settings_differences
 from labkit.episodes import episode_path
+from labkit.folderlock import LOCK_FILE, folder_lock, is_bookkeeping
 from labkit.progress import note
 
 __all__ = ["ShardsIncompleteError", "merge_shards"]
@@ -102,6 +104,8 @@ def merge_shards(shard_folders: list[str | Path], out: str | Path) -> Path:
     ``out`` must be new or empty; it gets the first n successes of the shards' union (episode
     files copied byte for byte), their failed attempts before the cut, and a ``meta.json`` with the
     shards' settings: the folder an unsharded ``collect`` with the same settings and seed writes.
+    It is written holding its lock (:mod:`labkit.folderlock`): a second merge into it at the same
+    time waits, then finds this merge there, file for file, and writes nothing.
     n is the shards' n; where a shard was run further with a larger ``--n`` (as a refused merge
     advises), the smallest n, which every shard reaches.
 
@@ -131,35 +135,62 @@ def merge_shards(shard_folders: list[str | Path], out: str | Path) -> Path:
         if problem is not None:
             raise ShardsIncompleteError(f"shard {shard.shard[0]}/{count} ({shard.path}): {problem}; run it again "
                                         f"(it re-collects what is missing), then merge again: `{_rerun(shard, n)}`")
-    _check_out(Path(out), folders)
+    out = Path(out)
+    _check_out(out, folders)
     if len(ns) > 1:
         note(f"merge: the shards were collected for n = {', '.join(map(str, ns))}; the merged dataset has n = {n}, "
              "which every shard reaches")
 
-    out = Path(out)
     successes = sorted(k for shard in by_index.values() for k in shard.episodes)
-    for k in successes[:n]:
-        source = by_index[k % count].episodes[k]
-        with atomic_write(episode_path(out, k)) as target, os.fdopen(
-                os.open(source, os.O_RDONLY | O_BINARY | O_NOFOLLOW), "rb") as data:
-            shutil.copyfileobj(data, target)
+    sources = {k: by_index[k % count].episodes[k] for k in successes[:n]}
     dropped = {k: reason for shard in by_index.values() for k, reason in shard.failed.items() if k <= cut}
-    if dropped:
-        write_failed(out, dropped, seed)
-    write_json(out / META_FILE, {"settings": by_index[0].meta["settings"], "n": n, "complete": True,
-                                         "labkit_version": __version__})  # last: only a whole merge is a dataset
+    meta = {"settings": by_index[0].meta["settings"], "n": n, "complete": True}
+    with folder_lock(out, "demonstration folder"):  # another merge into it: this one waits, then finds it done
+        if _merged(out, meta, sources, dropped):
+            return out
+        _check_empty(out)
+        for k, source in sources.items():
+            with atomic_write(episode_path(out, k)) as target, os.fdopen(
+                    os.open(source, os.O_RDONLY | O_BINARY | O_NOFOLLOW), "rb") as data:
+                shutil.copyfileobj(data, target)
+        if dropped:
+            write_failed(out, dropped, seed)
+        write_json(out / META_FILE, {**meta, "labkit_version": __version__})  # last: only a whole merge is a dataset
     return out
 
 
+def _merged(out: Path, meta: dict, sources: dict[int, Path], dropped: dict[int, str]) -> bool:
+    """Whether ``out`` holds this merge already, file for file (a merge that ran while this one waited)."""
+    if not os.path.lexists(out / META_FILE):
+        return False
+    try:
+        done = read_folder(out)
+    except (ValueError, OSError):  # DemoFormatError, DemoFolderError: not this merge (said by _check_empty)
+        return False
+    same_meta = {key: done.meta.get(key) for key in meta} == meta and "shard" not in done.meta
+    return (same_meta and done.failed == dropped and list(done.episodes) == list(sources)
+            and all(filecmp.cmp(done.episodes[k], source, shallow=False) for k, source in sources.items()))
+
+
 def _check_out(out: Path, shard_folders: list[Path]) -> None:
-    """``out`` is new or empty, not a shard folder nor inside one, and may be written to (made if missing)."""
+    """``out`` is not a shard folder nor inside one, may be written to (made if missing), and is new or empty.
+
+    Empty: but for the lock file, where it has one, and temporaries (:func:`labkit.folderlock.is_bookkeeping`).
+    A folder with a lock file may be one another merge is writing: it is judged once its lock is held.
+    """
     resolved = out.resolve()
     for folder in shard_folders:
         if resolved == folder.resolve() or folder.resolve() in resolved.parents:
             where = "a shard folder" if resolved == folder.resolve() else f"inside the shard folder {folder}"
             raise FileExistsError(f"{out} is {where}: merge into a new or empty folder of its own")
     make_output_folder(out)
-    if any(out.iterdir()):
+    if not (out / LOCK_FILE).exists():
+        _check_empty(out)  # refused before any lock file is made in it
+
+
+def _check_empty(out: Path) -> None:
+    """``out`` holds nothing but bookkeeping (its lock file, temporaries); else FileExistsError saying what to do."""
+    if any(not is_bookkeeping(entry) for entry in out.iterdir()):
         raise FileExistsError(f"{out} is not empty: merge into a new or empty folder (a merge that was stopped "
                               f"leaves one without {META_FILE}: delete it and merge again)")
 

@@ -19,6 +19,7 @@ from labkit import episodes as ep
 from labkit import rollouts
 from labkit.dataset import DemoDataset, collect_demos
 from labkit.demos import SettingsMismatchError, episode_seed
+from labkit.folderlock import LOCK_FILE
 from labkit.rollouts import DemoFormatError
 
 SMALL = (32, 64)
@@ -60,7 +61,7 @@ def reference(tmp_path_factory) -> Path:
 
 
 def test_layout_on_disk(reference):
-    names = sorted(f.name for f in reference.iterdir())
+    names = sorted(f.name for f in reference.iterdir() if f.name != LOCK_FILE)  # (the folder's lock file stays)
     assert names[-1] == "meta.json" and len([n for n in names if n.endswith(".npz")]) == N
     meta = json.loads((reference / "meta.json").read_text())
     s = meta["settings"]
