@@ -21,11 +21,13 @@ holds ``val_loss``: the same BC loss on them, in eval mode, without gradients
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
 import os
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,6 +43,7 @@ from labkit.devices import PRECISION_NAMES, resolve_device
 from labkit.distributed import Group
 from labkit.env import DEFAULT_IMAGE_SIZE_PX
 from labkit.evaluation import VALIDATION_SEED, evaluate
+from labkit.folderlock import folder_lock
 from labkit.checkpoints import CheckpointError, load_policy, save_policy
 from labkit.policy import Policy, PolicyConfig, bc_loss, get_config, normalize_pos
 from labkit.progress import progress
@@ -232,7 +235,8 @@ def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_e
     ``eval_every=0``: no rollouts (and no ``best.pt``).
     ``device``: "auto" (CUDA, else MPS, else the CPU), "cpu", "cuda", "cuda:N" or "mps"
     (:func:`labkit.devices.resolve_device`); it trains at :func:`autocast_dtype`'s precision there.
-    ``out``: a folder for checkpoints and history (resumes if it holds a run of the same settings).
+    ``out``: a folder for checkpoints and history (resumes if it holds a run of the same settings;
+    while another process trains into it, waits for that one, saying so, then resumes).
     Validation rollouts ask what the data's episodes asked (:func:`data_task`); ``n_distractors``
     overrides their distractor count. ``val_data``: held-out demonstrations (a DemoDataset or its
     folder, at the data's observation size, no episode seed shared with ``data``); each epoch's
@@ -245,7 +249,29 @@ def train(config: str | PolicyConfig, data, *, epochs: int | None = None, eval_e
     eval_episodes, seed = positive_int(eval_episodes, "eval_episodes"), seed_int(seed)
     run = _start(config, data, *resolve_schedule(recipe, epochs, eval_every), eval_episodes, seed, device, n_distractors,
                  val_data)
-    policy, group, out_dir = run.policy, run.group, Path(out) if out is not None else None
+    out_dir = Path(out) if out is not None else None
+    with _run_folder(out_dir, run.group):
+        return _fit(run, out_dir, eval_episodes, seed)
+
+
+@contextlib.contextmanager
+def _run_folder(out_dir: Path | None, group: Group) -> Iterator[None]:
+    """A run's folder held by one run at a time: another ``train`` into it waits, then resumes (and finds it done).
+
+    Rank 0 (the process that writes) takes the folder's lock (:func:`labkit.folderlock.folder_lock`, which
+    removes a killed run's temporaries); under torchrun the others wait for it, so that all resume from one state.
+    """
+    if out_dir is None:
+        yield
+        return
+    with folder_lock(out_dir, "training run") if group.main else contextlib.nullcontext():
+        group.barrier()
+        yield
+
+
+def _fit(run: _Run, out_dir: Path | None, eval_episodes: int, seed: int) -> TrainResult:
+    """The run ``train`` set up, resumed from ``out_dir`` where it holds one, trained to its last epoch."""
+    policy, group = run.policy, run.group
     start_epoch, history, best = 0, [], None
     if out_dir is not None and (out_dir / "last.pt").exists():
         start_epoch, history, best = _resume(out_dir / "last.pt", run.settings, policy, run.optimizer, run.schedule,
