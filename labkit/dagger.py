@@ -57,6 +57,7 @@ from labkit.demos import max_workers
 from labkit.devices import resolve_device
 from labkit.env import DOWN_QUAT_XYZW, WORKSPACE_M, PutInEnv
 from labkit.evaluation import evaluate
+from labkit.folderlock import LOCK_FILE, folder_lock, is_bookkeeping, remove_stale_temporaries
 from labkit.oracle import ACTIONS_PER_EPISODE, APPROACH_HEIGHT_M, STEP_NAMES, waypoint
 from labkit.policy import get_config
 from labkit.progress import note
@@ -688,8 +689,13 @@ def _seeds(base: int, exclude: set[int]) -> Iterator[int]:
         s += 1
 
 
-def _open_state(out: Path, identity: dict[str, Any]) -> dict[str, Any] | None:
-    """The folder's state if it continues these settings; None for a new or empty folder; else an error."""
+def _open_state(out: Path, identity: dict[str, Any], locked: bool = False) -> dict[str, Any] | None:
+    """The folder's state if it continues these settings; None for a new or empty folder; else an error.
+
+    Empty: but for its lock file and temporaries (:func:`labkit.folderlock.is_bookkeeping`). Not
+    ``locked`` (this process does not hold the folder's lock), a folder with a lock file but no
+    state yet may be one another run is starting: it is judged once the lock is held.
+    """
     path = out / STATE_FILE
     fix = "use the settings it was made with to continue it, or another --out folder for these"
     if path.exists():
@@ -701,7 +707,9 @@ def _open_state(out: Path, identity: dict[str, Any]) -> dict[str, Any] | None:
         if differs:
             raise DaggerSettingsError(f"{out} was made with other settings ({', '.join(differs)} differ); {fix}")
         return state
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+    if not locked and (out / LOCK_FILE).exists():
+        return None
+    if out.exists() and (not out.is_dir() or any(not is_bookkeeping(entry) for entry in out.iterdir())):
         raise FileExistsError(f"{out} is {'a file' if not out.is_dir() else 'not empty'} and has no {STATE_FILE}: "
                               "not a DAgger folder; give an empty or new folder")
     return None
@@ -801,6 +809,7 @@ def _round_episodes(ctx: _Context, folder: Path, checkpoint: Path, budget: int, 
     """Round ``r``'s learner episodes until ``quota`` labels: read from ``folder`` where there, else rolled
     out with the policy of ``checkpoint`` (the previous round's, loaded only if an episode is missing)."""
     folder.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(folder)  # of a killed run (compare holds the lock of the folder above it)
     beta = ctx.scale.beta ** r
     episodes: list[LearnerEpisode] = []
     got, env, policy = 0, None, None
@@ -930,7 +939,8 @@ def check_run(out: str | Path, scale: Scale, *, workers: int = 1,
 
     A refusal says what is valid: a ``scale`` that is no :class:`Scale`, ``workers`` beyond this
     machine's limit, a device it lacks, a folder of other settings (:class:`DaggerSettingsError`) or
-    one that is not a DAgger folder (:class:`FileExistsError`).
+    one that is not a DAgger folder (:class:`FileExistsError`). A folder with labkit's lock file and
+    no ``state.json`` yet (a run starting in it) passes here: :func:`compare` judges it again, holding its lock.
     """
     if not isinstance(scale, Scale):
         raise TypeError(f"scale must be a labkit.dagger.Scale (e.g. CLI_SCALE, NOTEBOOK_SCALE), got {type(scale).__name__}")
@@ -956,13 +966,26 @@ def compare(out: str | Path, scale: Scale = CLI_SCALE, *, results: str | Path | 
     budgets, each its own runs) are refused with :class:`DaggerSettingsError`. ``workers``: the
     demonstrations' collection processes (the data does not depend on them). ``loop``: what runs
     the rounds, :func:`dagger_loop` or an answer to notebook 09's exercise with its arguments.
+    One process at a time runs on ``out`` (:mod:`labkit.folderlock`): a second compare waits, saying
+    so, then reads what the first made.
     """
-    identity, state = check_run(out, scale, workers=workers, device=device)
-    out = Path(out)
+    check_run(out, scale, workers=workers, device=device)  # a refusal writes nothing, not even the lock file
+    with folder_lock(out, "DAgger run"):  # another compare on it: this one waits, then reads what that one made
+        return _compare(Path(out), scale, results, workers, device, loop)
+
+
+def _compare(out: Path, scale: Scale, results: str | Path | None, workers: int, device: str | torch.device | None,
+             loop: Callable[..., list[Any]]) -> dict[str, Any]:
+    """:func:`compare`'s work, its folder's lock held (so its state is read again: a run may have written it meanwhile)."""
+    identity = scale.identity(device)
+    state = _open_state(out, identity, locked=True)
+    fresh = state is None
     state = state or {"format": STATE_FORMAT, "settings": identity, "bc": {}, "dagger": {},
                                            "demos_s": 0.0}
     started = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
+    if fresh:  # first of all: a run killed while it collects its demonstrations leaves a folder the next run resumes
+        write_text(out / STATE_FILE, json.dumps(state, indent=1) + "\n")
     demos, demos_s = _demos(out, scale, max(scale.budgets) // ACTIONS_PER_EPISODE, workers)
     state["demos_s"] = round(state.get("demos_s", 0.0) + demos_s, 2)
     ctx = _Context(out, scale, device, demos, {int(s) for s in demos.seeds}, state)

@@ -8,7 +8,9 @@ setting lands in a new folder instead of silently reusing stale work.
 
 Both helpers are thin: :func:`labkit.collect_demos` and :func:`labkit.training.train` already
 resume from a folder, so a "hit" is a resume that finds nothing left to do; the recipe's defaults
-come from :func:`labkit.training.resolve_schedule`, as ``train`` applies them.
+come from :func:`labkit.training.resolve_schedule`, as ``train`` applies them. Two notebooks that
+ask for one entry at once take turns on its folder's lock (:mod:`labkit.folderlock`): the second
+waits, then finds the entry made.
 
 Paths are resolved against the repository's ``data/`` folder (notebooks run with their own folder
 as working directory) and shown relative to the working directory, so stored notebook outputs
@@ -25,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import labkit
+from labkit.folderlock import folder_lock
 from labkit.progress import note
 from labkit.tasks import DEFAULT_DISTRACTORS, Task
 
@@ -140,9 +143,10 @@ def cached_train(config, demos, recipe="notebook", epochs: int | None = None, se
 
     folder = train_folder(config, demos, recipe, epochs, seed, eval_every, eval_episodes, n_distractors, device)
     recipe, epochs, eval_every = resolve_schedule(recipe, epochs, eval_every)  # train's own defaults
-    note(f"{'loading' if (folder / 'history.json').exists() else 'training'} {shown(folder)}")
-    return train(config, demos, epochs=epochs, eval_every=eval_every, eval_episodes=eval_episodes, seed=seed,
-                 out=folder, recipe=recipe, n_distractors=n_distractors, device=device)
+    with folder_lock(shown(folder), "training run"):  # held from here, so that the note says what this run finds
+        note(f"{'loading' if (folder / 'history.json').exists() else 'training'} {shown(folder)}")
+        return train(config, demos, epochs=epochs, eval_every=eval_every, eval_episodes=eval_episodes, seed=seed,
+                     out=folder, recipe=recipe, n_distractors=n_distractors, device=device)
 
 
 def dagger_folder(scale=None, device="auto") -> Path:
@@ -169,7 +173,8 @@ def cached_dagger(loop=None, scale=None, device="auto") -> tuple[Path, dict[str,
 
     scale = dagger.NOTEBOOK_SCALE if scale is None else scale
     folder = dagger_folder(scale, device)
-    note(f"{'reading' if (folder / dagger.STATE_FILE).exists() else 'running'} {shown(folder)}")
-    results = dagger.compare(shown(folder), scale, workers=NOTEBOOK_WORKERS, device=device,
-                             loop=dagger.dagger_loop if loop is None else loop)
+    with folder_lock(shown(folder), "DAgger run"):  # held from here, so that the note says what this run finds
+        note(f"{'reading' if (folder / dagger.STATE_FILE).exists() else 'running'} {shown(folder)}")
+        results = dagger.compare(shown(folder), scale, workers=NOTEBOOK_WORKERS, device=device,
+                                 loop=dagger.dagger_loop if loop is None else loop)
     return shown(folder), results
