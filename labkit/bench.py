@@ -172,6 +172,42 @@ def _random_batch(config, batch_size: int, shrunk: bool) -> dict:
     return batch
 
 
+def kernels_in_force() -> str:
+    """What decides the training kernels here: the CPU's bf16 and AVX-512 flags, ATen's capability,
+    the oneDNN/MKL limits set (``ONEDNN_MAX_CPU_ISA=AVX2`` and the like emulate an AVX2 laptop), threads."""
+    import os
+
+    import torch  # torch for `bench train` only: `bench env` and the physics-hash test import bench without it
+
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as file:  # Linux only
+            flags = set(file.read().split())
+    except OSError:
+        flags = set()
+    cpu = ", ".join(f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags) or "unknown"
+    limits = ", ".join(f"{k}={os.environ[k]}" for k in ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA",
+                                                        "MKL_ENABLE_INSTRUCTIONS", "LABKIT_PRECISION") if k in os.environ)
+    return (f"CPU flags: {cpu}; ATen capability {torch.backends.cpu.get_cpu_capability()}; "
+            f"limits: {limits or 'none'}; {torch.get_num_threads()} threads")
+
+
+def train_flops_per_sample(config: str = "ours", recipe: str = "fast") -> float:
+    """FLOPs of one training sample (forward and backward) of ``config`` under ``recipe``, by torch's own counter."""
+    import torch  # torch for `bench train` only: `bench env` and the physics-hash test import bench without it
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from labkit.policy import Policy, bc_loss, get_config
+    from labkit.training import get_recipe
+
+    recipe = get_recipe(recipe)
+    policy = Policy(get_config(config, image_size=recipe.image_size, observation_size=recipe.observation_size))
+    batch = _random_batch(policy.config, recipe.batch_size, shrunk=True)
+    with FlopCounterMode(display=False) as counter:
+        loss, _ = bc_loss({k: v.float() for k, v in policy(batch).items()}, batch)
+        loss.backward()
+    return counter.get_total_flops() / recipe.batch_size
+
+
 def bench_train(config: str = "ours", recipes: tuple[str, ...] = ("paper", "cpu", "fast"), steps: int = 8) -> list[dict]:
     """Training samples/s of ``config`` under each recipe, and the share of the matmul peak it reaches.
 
@@ -215,7 +251,7 @@ def bench_train(config: str = "ours", recipes: tuple[str, ...] = ("paper", "cpu"
 
 def print_train_bench(rows: list[dict], config: str) -> None:
     """One line per recipe: samples/s and the achieved share of the matmul peak."""
-    print(f"training benchmark, config {config!r}, {__import__('torch').get_num_threads()} threads (medians)")
+    print(f"training benchmark, config {config!r} (medians); {kernels_in_force()}")
     for r in rows:
         h, w = r["image_size"]
         print(f"{r['recipe']:>6}: {h}x{w}, {r['frames']} frames, batch {r['batch']}, {r['precision']}: "

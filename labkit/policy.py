@@ -182,6 +182,41 @@ def shrink(images: torch.Tensor, size: tuple[int, int], masks: bool) -> torch.Te
     return images[..., k // 2::k, k // 2::k] if masks else F.avg_pool2d(images, k)
 
 
+def _taps_used(size: int, kernel: int, stride: int, padding: int) -> tuple[int, int, int, int]:
+    """Of a kernel's taps along one axis, the first and last that meet the input for some output,
+    and the zero padding the trimmed kernel needs before and after to give the same outputs."""
+    outputs = (size + 2 * padding - kernel) // stride + 1
+    used = [t for t in range(kernel) if any(0 <= i * stride - padding + t < size for i in range(outputs))]
+    first, last = used[0], used[-1]
+    before = padding - first
+    after = max(0, (outputs - 1) * stride + (last - first + 1) - size - before)
+    return first, last, before, after
+
+
+class TrimmedConv2d(nn.Conv2d):
+    """A convolution that skips the kernel rows and columns which, at this input's size, meet only zero padding.
+
+    Why: at the notebook and fast recipes' 32×64 input, ResNet-18's last stage works on 1×2 feature
+    maps, where two of a 3×3 kernel's three rows only ever multiply padding zeros. Those products
+    add exactly nothing, yet they were about a third of a training step's time on an AVX2 CPU
+    (``python -m labkit bench train``). The trimmed kernel gives the same outputs (up to the order
+    of float additions) and the same gradients (the skipped taps' are zero); weights, checkpoints
+    and larger inputs are untouched.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.padding_mode != "zeros" or self.dilation != (1, 1) or isinstance(self.padding, str):
+            return super().forward(x)
+        h = _taps_used(x.shape[-2], self.kernel_size[0], self.stride[0], self.padding[0])
+        w = _taps_used(x.shape[-1], self.kernel_size[1], self.stride[1], self.padding[1])
+        if (h[0], h[1], w[0], w[1]) == (0, self.kernel_size[0] - 1, 0, self.kernel_size[1] - 1):
+            return super().forward(x)
+        weight = self.weight[:, :, h[0]:h[1] + 1, w[0]:w[1] + 1]
+        if h[2] == h[3] and w[2] == w[3]:
+            return F.conv2d(x, weight, self.bias, self.stride, (h[2], w[2]), 1, self.groups)
+        return F.conv2d(F.pad(x, (w[2], w[3], h[2], h[3])), weight, self.bias, self.stride, 0, 1, self.groups)
+
+
 class Policy(nn.Module):
     """π_θ: stacked views + instruction vector + ee_state → (pos, rot, release) (§3.3, Figure 2).
 
@@ -198,6 +233,9 @@ class Policy(nn.Module):
         trunk = resnet18(weights=None)  # trained from scratch
         trunk.conv1 = nn.Conv2d(config.in_channels, 64, kernel_size=7, stride=2, padding=3, bias=False)
         trunk.fc = nn.Identity()
+        for module in trunk.modules():  # same parameters, order and init: only forward changes
+            if type(module) is nn.Conv2d:
+                module.__class__ = TrimmedConv2d
         self.trunk = trunk
         # labkit's language keypoints (labkit.keypoints): None in the paper's network
         self.keypoint_head = build_keypoint_head(config, len(VIEWS), EE_STATE_SIZE, lambda: self.language)
