@@ -208,6 +208,31 @@ def train_flops_per_sample(config: str = "ours", recipe: str = "fast") -> float:
     return counter.get_total_flops() / recipe.batch_size
 
 
+def train_samples_per_s(config, recipe="notebook", steps: int = 3) -> float:
+    """Training samples/s of ``config`` (a name or a PolicyConfig) under ``recipe`` on this machine, now.
+
+    The median of ``steps`` steps after one warm-up step, on random inputs of the shapes training
+    feeds, with the recipe's batch, precision, memory format and optimizer: what a notebook's
+    training cell says it expects before it starts (a few seconds).
+    """
+    import torch  # torch for `bench train` only: `bench env` and the physics-hash test import bench without it
+
+    from labkit.policy import Policy
+    from labkit.training import MEMORY_FORMAT, _adam_options, _parameter_groups, get_recipe, trained_config, uses_bf16
+
+    recipe = get_recipe(recipe)
+    policy = Policy(trained_config(config, recipe, recipe.observation_size)).to(memory_format=MEMORY_FORMAT)
+    optimizer = torch.optim.Adam(_parameter_groups(policy, recipe), lr=recipe.lr, **_adam_options(torch.device("cpu")))
+    batch = _random_batch(policy.config, recipe.batch_size, shrunk=True)
+    bf16 = uses_bf16(recipe, torch.device("cpu"))
+    times = []
+    for _ in range(steps + 1):
+        start = time.perf_counter()
+        _train_step(policy, optimizer, batch, bf16)
+        times.append(time.perf_counter() - start)
+    return recipe.batch_size / statistics.median(times[1:])
+
+
 def bench_train(config: str = "ours", recipes: tuple[str, ...] = ("paper", "cpu", "fast"), steps: int = 8) -> list[dict]:
     """Training samples/s of ``config`` under each recipe, and the share of the matmul peak it reaches.
 

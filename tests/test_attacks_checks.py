@@ -624,12 +624,18 @@ def test_an_interrupt_stops_the_answer(monkeypatch: pytest.MonkeyPatch) -> None:
     import _thread
 
     shorten_the_limit(monkeypatch, 60.0)
+    # SIGINT handled by Python, as in a kernel: a shell's background job (.ci/run's streams) starts with it
+    # ignored, and then interrupt_main does nothing and the answer runs into the 60 s limit instead.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     timer = threading.Timer(0.2, _thread.interrupt_main)
     before = set(threading.enumerate()) | {timer}
-    timer.start()
-    with pytest.raises(KeyboardInterrupt):
-        checks.check_release_rule(loops_in_a_bare_except)
-    timer.join()
+    try:
+        timer.start()
+        with pytest.raises(KeyboardInterrupt):
+            checks.check_release_rule(loops_in_a_bare_except)
+        timer.join()
+    finally:
+        signal.signal(signal.SIGINT, previous)
     time.sleep(0.1)
     assert set(threading.enumerate()) <= before
 

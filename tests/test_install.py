@@ -1,6 +1,7 @@
 """Issue 22: ``pip install -e .`` alone (no requirements.txt) gives a working labkit, the way Colab's
-first cell installs it: in a new venv that sees the system's packages (as Colab's preinstalled torch,
-numpy, matplotlib and transformers), pip installs labkit, keeps the torch it finds (it satisfies
+first cell installs it: in a new venv that sees the packages of the Python running the tests (as
+Colab's preinstalled torch, numpy, matplotlib and transformers, whether that Python is a venv's or
+the system's), pip installs labkit, keeps the torch it finds (it satisfies
 pyproject's lower bound), and ``python -m labkit rollout`` runs an episode and writes its film strip.
 
 The venv gets a copy of the project (pyproject.toml, README.md, labkit/), so building it writes
@@ -13,6 +14,7 @@ from __future__ import annotations
 import shutil
 import subprocess
 import sys
+import sysconfig
 from pathlib import Path
 
 import pytest
@@ -36,6 +38,19 @@ def _can_fetch_build_requirements(python: Path) -> str | None:
     return None if result.returncode == 0 else _tail(result, 5)
 
 
+def _see_these_packages(python: Path) -> None:
+    """Let the new venv's ``python`` import the running interpreter's packages, after its own.
+
+    ``venv --system-site-packages`` would show it the *base* interpreter's packages only: run from a
+    venv (as the README's set-up is), the tests' torch would not be there. A ``.pth`` file of the
+    running interpreter's site-packages folders works from a venv and from the system alike.
+    """
+    own = _run([python, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"], timeout=60).stdout.strip()
+    outer = [path for path in sys.path if path.endswith("site-packages") and Path(path).is_dir()]
+    outer = outer or [sysconfig.get_paths()["purelib"]]
+    (Path(own) / "_tests_outer_packages.pth").write_text("\n".join(outer) + "\n")
+
+
 def test_pip_install_e_alone_keeps_the_preinstalled_torch_and_runs_a_rollout(tmp_path):
     project = tmp_path / "labkit-src"
     project.mkdir()
@@ -44,9 +59,10 @@ def test_pip_install_e_alone_keeps_the_preinstalled_torch_and_runs_a_rollout(tmp
     shutil.copytree(REPO / "labkit", project / "labkit", ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
 
     venv = tmp_path / "venv"
-    created = _run([sys.executable, "-m", "venv", "--system-site-packages", venv], timeout=120)
+    created = _run([sys.executable, "-m", "venv", venv], timeout=120)
     assert created.returncode == 0, _tail(created)
     python = venv / "bin" / "python"
+    _see_these_packages(python)
     before = _run([python, "-c", "import torch; print(torch.__version__)"], timeout=120)
     assert before.returncode == 0, _tail(before)
     torch_before = before.stdout.strip()

@@ -144,9 +144,24 @@ def cached_train(config, demos, recipe="notebook", epochs: int | None = None, se
     folder = train_folder(config, demos, recipe, epochs, seed, eval_every, eval_episodes, n_distractors, device)
     recipe, epochs, eval_every = resolve_schedule(recipe, epochs, eval_every)  # train's own defaults
     with folder_lock(shown(folder), "training run"):  # held from here, so that the note says what this run finds
-        note(f"{'loading' if (folder / 'history.json').exists() else 'training'} {shown(folder)}")
+        if (folder / "history.json").exists():
+            note(f"loading {shown(folder)}")
+        else:
+            note(f"training {shown(folder)}{expected_time(config, recipe, epochs, len(demos), device)}")
         return train(config, demos, epochs=epochs, eval_every=eval_every, eval_episodes=eval_episodes, seed=seed,
                      out=folder, recipe=recipe, n_distractors=n_distractors, device=device)
+
+
+def expected_time(config, recipe, epochs: int, samples: int, device="auto") -> str:
+    """``": about N s here (…)"``: a training's expected length from a few steps measured now (CPU only)."""
+    from labkit.bench import train_samples_per_s
+    from labkit.devices import resolve_device
+
+    if resolve_device(device).type != "cpu":
+        return ""
+    rate = train_samples_per_s(config, recipe)
+    return (f": about {epochs * samples / rate:.0f} s of training here ({epochs} epochs of {samples} samples at "
+            f"{rate:.0f} samples/s, measured on this machine just now), then the evaluation")
 
 
 def dagger_folder(scale=None, device="auto") -> Path:
