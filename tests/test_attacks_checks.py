@@ -624,8 +624,8 @@ def test_an_interrupt_stops_the_answer(monkeypatch: pytest.MonkeyPatch) -> None:
     import _thread
 
     shorten_the_limit(monkeypatch, 60.0)
-    # SIGINT handled by Python, as in a kernel: a shell's background job (.ci/run's streams) starts with it
-    # ignored, and then interrupt_main does nothing and the answer runs into the 60 s limit instead.
+    # SIGINT handled by Python, as in a kernel: a command a script starts in the background (`pytest … &`)
+    # starts with it ignored, and then interrupt_main does nothing and the answer runs into the 60 s limit.
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     timer = threading.Timer(0.2, _thread.interrupt_main)
     before = set(threading.enumerate()) | {timer}
