@@ -671,13 +671,29 @@ class _Context:
     demos: DemoDataset
     exclude: set[int]  # the demonstrations' seeds: no learner or test episode uses one
     state: dict[str, Any]
+    trainings: int | None = None  # new policies this call may still train (None: all it needs)
     frames: int = field(init=False)
 
     def __post_init__(self) -> None:
         self.frames = get_config(self.scale.config).frames
 
+    def may_train(self) -> None:
+        """Count one new policy; :class:`_Paused` when this call has trained all it was allowed to."""
+        if self.trainings is not None:
+            if self.trainings <= 0:
+                raise _Paused
+            self.trainings -= 1
+
     def save(self) -> None:
         write_text(self.out / STATE_FILE, json.dumps(self.state, indent=1) + "\n")
+
+
+class _Paused(BaseException):
+    """A call of :func:`compare` with ``trainings=k`` has trained its k policies and there are more to train.
+
+    A BaseException, so that it passes through a student's loop (an ``except Exception`` there
+    would otherwise swallow it); :func:`compare` catches it and returns None.
+    """
 
 
 def _seeds(base: int, exclude: set[int]) -> Iterator[int]:
@@ -792,6 +808,7 @@ def _bc(ctx: _Context, n: int) -> dict[str, Any]:
     """BC on the first ``n`` demonstrations, trained and judged once (DAgger's round 0 is one of these)."""
     key = str(n)
     if key not in ctx.state["bc"]:
+        ctx.may_train()
         labels = ACTIONS_PER_EPISODE * n
         data = AggregatedDataset(ctx.demos, n, frames=ctx.frames, repeat=_repeat(ctx.scale, labels), tag={"bc": n})
         note(f"dagger: BC on {n} demonstrations ({labels} labels)")
@@ -898,6 +915,7 @@ def _dagger(ctx: _Context, budget: int, loop: Callable[..., list[Any]] = dagger_
         made.add(r)
         episodes = new[r]
         if r > len(run["rounds"]):
+            ctx.may_train()
             labels = ACTIONS_PER_EPISODE * n0 + sum(ep.labelled for ep in learner)
             data = AggregatedDataset(ctx.demos, n0, learner, frames=ctx.frames, repeat=_repeat(ctx.scale, labels),
                                      tag={"dagger_budget": budget, "round": r})
@@ -950,7 +968,8 @@ def check_run(out: str | Path, scale: Scale, *, workers: int = 1,
 
 
 def compare(out: str | Path, scale: Scale = CLI_SCALE, *, results: str | Path | None = None, workers: int = 1,
-            device: str | torch.device | None = "auto", loop: Callable[..., list[Any]] = dagger_loop) -> dict[str, Any]:
+            device: str | torch.device | None = "auto", loop: Callable[..., list[Any]] = dagger_loop,
+            trainings: int | None = None) -> dict[str, Any] | None:
     """BC against DAgger at each of ``scale.budgets`` expert labels; the results (written to ``results`` if given).
 
     For each budget B: BC trains on B / 4 demonstrations; DAgger on ``scale.plan(B)``'s
@@ -967,15 +986,23 @@ def compare(out: str | Path, scale: Scale = CLI_SCALE, *, results: str | Path | 
     demonstrations' collection processes (the data does not depend on them). ``loop``: what runs
     the rounds, :func:`dagger_loop` or an answer to notebook 09's exercise with its arguments.
     One process at a time runs on ``out`` (:mod:`labkit.folderlock`): a second compare waits, saying
-    so, then reads what the first made.
+    so, then reads what the first made. ``trainings``: train at most this many new policies in this
+    call; a call that stops with more left to train returns None, and the next call goes on from
+    there (notebook 09 trains one policy a cell, so that a student sees each one's progress).
     """
     check_run(out, scale, workers=workers, device=device)  # a refusal writes nothing, not even the lock file
+    if trainings is not None:
+        trainings = int_in_range(trainings, "trainings", 0, 10**6)
     with folder_lock(out, "DAgger run"):  # another compare on it: this one waits, then reads what that one made
-        return _compare(Path(out), scale, results, workers, device, loop)
+        try:
+            return _compare(Path(out), scale, results, workers, device, loop, trainings)
+        except _Paused:
+            note(f"dagger: trained {trainings} new polic{'y' if trainings == 1 else 'ies'}; run again to go on")
+            return None
 
 
 def _compare(out: Path, scale: Scale, results: str | Path | None, workers: int, device: str | torch.device | None,
-             loop: Callable[..., list[Any]]) -> dict[str, Any]:
+             loop: Callable[..., list[Any]], trainings: int | None = None) -> dict[str, Any]:
     """:func:`compare`'s work, its folder's lock held (so its state is read again: a run may have written it meanwhile)."""
     identity = scale.identity(device)
     state = _open_state(out, identity, locked=True)
@@ -988,7 +1015,7 @@ def _compare(out: Path, scale: Scale, results: str | Path | None, workers: int, 
         write_text(out / STATE_FILE, json.dumps(state, indent=1) + "\n")
     demos, demos_s = _demos(out, scale, max(scale.budgets) // ACTIONS_PER_EPISODE, workers)
     state["demos_s"] = round(state.get("demos_s", 0.0) + demos_s, 2)
-    ctx = _Context(out, scale, device, demos, {int(s) for s in demos.seeds}, state)
+    ctx = _Context(out, scale, device, demos, {int(s) for s in demos.seeds}, state, trainings)
     ctx.save()
     table = []
     for budget in sorted(scale.budgets):

@@ -407,6 +407,20 @@ def test_an_interrupted_comparison_continues_to_the_same_results(run, tmp_path, 
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_a_comparison_one_policy_a_call_ends_with_the_same_results(run, tmp_path):
+    """Notebook 09 trains one policy a cell: calls with trainings=1 stop after each new policy, then finish alike."""
+    _, _, whole = run
+    stepped = tmp_path / "stepped"
+    trained = []
+    for _ in range(3):  # BC on 3 demonstrations, round 0 (BC on 2), round 1; round 2 is left for the last call
+        assert dagger.compare(stepped, TINY_SCALE, device="cpu", trainings=1) is None
+        state = json.loads((stepped / "state.json").read_text())
+        trained.append(len(state["bc"]) + len(state["dagger"].get("12", {}).get("rounds", [])))
+    assert trained == [1, 2, 3]
+    assert without_times(dagger.compare(stepped, TINY_SCALE, device="cpu")) == without_times(whole)
+    assert without_times(dagger.compare(stepped, TINY_SCALE, device="cpu", trainings=0)) == without_times(whole)
+
+
 def wrong_loops():
     """DAgger loops a student might write (tests/dagger_loops.py), each with what labkit's comparison says of it."""
     return [(loops.policy_zero_every_round, "rolls out the latest policy, round 1's"),

@@ -176,20 +176,22 @@ def dagger_folder(scale=None, device="auto") -> Path:
     return cache_folder("dagger", {**scale.identity(device), "budgets": sorted(scale.budgets)})
 
 
-def cached_dagger(loop=None, scale=None, device="auto") -> tuple[Path, dict[str, Any]]:
+def cached_dagger(loop=None, scale=None, device="auto", trainings: int | None = None) -> tuple[Path, dict[str, Any] | None]:
     """Notebook 09's BC-against-DAgger comparison (:func:`labkit.dagger.compare`), run once, then read.
 
     ``loop``: what runs DAgger's rounds (:func:`labkit.dagger.dagger_loop`, or the notebook's answer
     to its exercise; a loop that breaks DAgger's rules is refused before it writes anything, so a
     wrong answer never leaves wrong data in the cache). ``scale``: :data:`labkit.dagger.NOTEBOOK_SCALE`
-    unless given. Returns the folder (relative to the working directory) and the results.
+    unless given. ``trainings``: train at most this many new policies in this call (notebook 09 trains
+    one a cell); the results are None while there are more to train. Returns the folder (relative
+    to the working directory) and the results.
     """
     from labkit import dagger  # torch only when a notebook runs DAgger
 
     scale = dagger.NOTEBOOK_SCALE if scale is None else scale
     folder = dagger_folder(scale, device)
     with folder_lock(shown(folder), "DAgger run"):  # held from here, so that the note says what this run finds
-        note(f"{'reading' if (folder / dagger.STATE_FILE).exists() else 'running'} {shown(folder)}")
+        note(f"{'going on with' if (folder / dagger.STATE_FILE).exists() else 'starting'} {shown(folder)}")
         results = dagger.compare(shown(folder), scale, workers=NOTEBOOK_WORKERS, device=device,
-                                 loop=dagger.dagger_loop if loop is None else loop)
+                                 loop=dagger.dagger_loop if loop is None else loop, trainings=trainings)
     return shown(folder), results
