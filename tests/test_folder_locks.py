@@ -26,6 +26,8 @@ from filelock import FileLock
 
 from labkit.folderlock import LOCK_FILE, folder_lock
 
+pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="kills its children's sessions (POSIX)")
+
 REPO = Path(__file__).resolve().parents[1]
 TESTS = Path(__file__).resolve().parent
 #: Demonstrations of the collection tests (tests/test_attacks_collection.py's tiny scale).
