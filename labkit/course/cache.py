@@ -154,6 +154,7 @@ def cached_train(config, demos, recipe="notebook", epochs: int | None = None, se
 
 def expected_time(config, recipe, epochs: int, samples: int, device="auto") -> str:
     """``": about N s here (…)"``: a training's expected length from a few steps measured now (CPU only)."""
+    # torch only when a notebook trains: notebooks 01-03 import this module without it
     from labkit.bench import train_samples_per_s
     from labkit.devices import resolve_device
 
