@@ -1,8 +1,22 @@
 """DAgger loops a student might write (notebook 09's exercise), shared by the tests of the check
 (tests/test_checks.py, tests/test_attacks_checks.py) and of the comparison that refuses them
-(tests/test_dagger.py). Each has the signature of :func:`labkit.dagger.dagger_loop`."""
+(tests/test_dagger.py). Each has the signature of :func:`labkit.dagger.dagger_loop`. Also
+:func:`without_times`: a comparison's results without what varies run to run (tests/test_dagger.py,
+tests/test_folder_locks.py)."""
 
 from labkit import dagger
+
+#: The keys of a comparison's results that hold times or the device: everything else is the same run to run.
+TIMES = {"train_s", "eval_s", "rollout_s", "seconds", "wall_s", "demos_s", "device"}
+
+
+def without_times(value):
+    """``value`` (results, nested dicts and lists) without the keys of :data:`TIMES`."""
+    if isinstance(value, dict):
+        return {k: without_times(v) for k, v in value.items() if k not in TIMES}
+    if isinstance(value, list):
+        return [without_times(v) for v in value]
+    return value
 
 
 def policy_zero_every_round(policy, rounds, roll_out, retrain):

@@ -22,6 +22,7 @@ from labkit.oracle import ACTIONS_PER_EPISODE, Oracle, run_episode, waypoint
 from labkit.rollouts import Rollout, rollout
 from labkit.training import Recipe
 import dagger_loops as loops  # tests/dagger_loops.py
+from dagger_loops import without_times  # tests/dagger_loops.py
 from interruptions import Crash, crash_after_first_save  # tests/interruptions.py
 from test_training import demos  # noqa: F401 - three demonstrations at 32x64
 
@@ -29,7 +30,6 @@ TINY = Recipe("tiny", epochs=2, image_size=(16, 32), eval_every=0, batch_size=4,
 #: Budget 12: BC on 3 demonstrations; DAgger on 2 (8 labels) and 2 rounds of 2 labels each.
 TINY_SCALE = Scale("tiny", budgets=(12,), rounds=2, eval_episodes=2, train_samples=48, recipe=TINY)
 #: Keys of the results that are times or the machine, not outcomes.
-TIMES = {"train_s", "eval_s", "rollout_s", "seconds", "wall_s", "demos_s", "device"}
 
 
 @pytest.fixture(scope="module")
@@ -44,14 +44,6 @@ class Hover:
 
     def act(self, history, instruction):
         return {"pos": np.array([0.5, 0.0, 0.2], np.float32), "rot": DOWN_QUAT_XYZW.astype(np.float32), "release": 0}
-
-
-def without_times(value):
-    if isinstance(value, dict):
-        return {k: without_times(v) for k, v in value.items() if k not in TIMES}
-    if isinstance(value, list):
-        return [without_times(v) for v in value]
-    return value
 
 
 # --------------------------------------------------------------------------- the expert

@@ -25,6 +25,7 @@ import pytest
 from filelock import FileLock
 
 from labkit.folderlock import LOCK_FILE, folder_lock
+from dagger_loops import without_times  # tests/dagger_loops.py
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="kills its children's sessions (POSIX)")
 
@@ -46,8 +47,6 @@ PAUSED_AT_MOST_S = 600
 CHILD_THREADS = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 #: What the waiting run says (labkit.folderlock.folder_lock).
 WAITING = "waiting for another run of this"
-#: Keys of the DAgger results that are times or the machine, not outcomes (as tests/test_dagger.py).
-TIMES = {"train_s", "eval_s", "rollout_s", "seconds", "wall_s", "demos_s", "device"}
 
 
 # --------------------------------------------------------------------------- what the children share
@@ -68,14 +67,6 @@ def files(folder: Path) -> dict[str, bytes]:
 def temporaries(folder: Path) -> list[Path]:
     """The temporary files of labkit.atomic.atomic_write anywhere under ``folder``."""
     return sorted(folder.rglob(".*.tmp"))
-
-
-def without_times(value):
-    if isinstance(value, dict):
-        return {k: without_times(v) for k, v in value.items() if k not in TIMES}
-    if isinstance(value, list):
-        return [without_times(v) for v in value]
-    return value
 
 
 def _pause(flags: str | Path, name: str) -> None:
