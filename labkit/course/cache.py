@@ -29,6 +29,7 @@ from typing import Any
 import labkit
 from labkit.folderlock import folder_lock
 from labkit.progress import note
+from labkit.rollouts import ACTIONS_PER_EPISODE
 from labkit.tasks import DEFAULT_DISTRACTORS, Task
 
 #: Demonstrations the notebooks of stages 4–6 train on (about 20 s to collect with 2 workers).
@@ -147,7 +148,7 @@ def cached_train(config, demos, recipe="notebook", epochs: int | None = None, se
         if (folder / "history.json").exists():
             note(f"loading {shown(folder)}")
         else:
-            note(f"training {shown(folder)}{expected_time(config, recipe, epochs, len(demos), device)}")
+            note(f"training {shown(folder)}{expected_time(config, recipe, epochs, int(demos.episodes) * ACTIONS_PER_EPISODE, device)}")
         return train(config, demos, epochs=epochs, eval_every=eval_every, eval_episodes=eval_episodes, seed=seed,
                      out=folder, recipe=recipe, n_distractors=n_distractors, device=device)
 
