@@ -249,7 +249,7 @@ def bench_train(config: str = "ours", recipes: tuple[str, ...] = ("paper", "cpu"
     from labkit.training import MEMORY_FORMAT, _adam_options, _parameter_groups, get_recipe, uses_bf16
 
     rows = []
-    peaks = {"float32": matmul_gflops(dtype="float32"), "bfloat16": matmul_gflops(dtype="bfloat16")}
+    peaks: dict[str, float] = {}  # only the precision trained at: a bf16 matmul takes minutes on a CPU without bf16
     for name in recipes:
         recipe = get_recipe(name)
         cfg = get_config(config, image_size=recipe.image_size, observation_size=recipe.observation_size)
@@ -267,7 +267,10 @@ def bench_train(config: str = "ours", recipes: tuple[str, ...] = ("paper", "cpu"
             _train_step(policy, optimizer, batch, bf16)
             times.append(time.perf_counter() - start)
         median = statistics.median(times[2:])
-        peak = peaks["bfloat16" if bf16 else "float32"]
+        dtype = "bfloat16" if bf16 else "float32"
+        if dtype not in peaks:
+            peaks[dtype] = matmul_gflops(dtype=dtype)
+        peak = peaks[dtype]
         rows.append({"recipe": name, "image_size": cfg.image_size, "frames": cfg.frames, "batch": recipe.batch_size,
                      "precision": "bf16 autocast" if bf16 else "fp32", "samples_per_s": recipe.batch_size / median,
                      "gflops": flops / median / 1e9, "peak_gflops": peak, "share_of_peak": flops / median / 1e9 / peak})
