@@ -263,16 +263,6 @@ class Policy(nn.Module):
         config = name if isinstance(name, PolicyConfig) else get_config(name, **overrides)
         return cls(config)
 
-    def save(self, path, half: bool = False, extra: dict[str, Any] | None = None):
-        """``policy.save(path)``: a checkpoint with its config, that :func:`labkit.load_policy` reads back.
-
-        :func:`labkit.checkpoints.save_policy` writes it (atomically); ``half`` stores fp16 weights.
-        Returns the path.
-        """
-        from labkit.checkpoints import save_policy  # checkpoints imports this module
-
-        return save_policy(self, path, half=half, extra=extra)
-
     # ------------------------------------------------------------------ network
 
     def view_input(self, rgb: torch.Tensor, seg: torch.Tensor | None) -> torch.Tensor:

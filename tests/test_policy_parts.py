@@ -169,21 +169,6 @@ def test_pos_normalization_round_trips():
     assert torch.allclose(denormalize_pos(normalize_pos(x)), x)
 
 
-def test_a_homework_saves_and_loads_a_policy_as_the_public_api_promises(tmp_path):
-    """SPEC's API table: ``Policy.from_config(name)``, ``policy.save(path)``, ``labkit.load_policy(path)``."""
-    import labkit
-
-    policy = labkit.Policy.from_config("no_stacking", image_size=(16, 32)).eval()
-    saved = policy.save(tmp_path / "homework" / "mine.pt")
-    assert saved == tmp_path / "homework" / "mine.pt"
-    loaded = labkit.load_policy(saved)
-    assert loaded.config == policy.config
-    batch = _batch(policy.config)
-    with torch.no_grad():
-        assert torch.equal(loaded(batch)["pos"], policy(batch)["pos"])
-    assert labkit.load_policy(policy.save(tmp_path / "half.pt", half=True)).config == policy.config
-
-
 def test_checkpoint_round_trip_and_mismatch(tmp_path):
     policy = Policy.from_config("no_stacking", image_size=(16, 32))
     batch = _batch(policy.config)
