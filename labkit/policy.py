@@ -410,3 +410,16 @@ def bc_loss(pred: dict[str, torch.Tensor], target: dict[str, torch.Tensor],
     }
     w_pos, w_rot, w_release = weights
     return w_pos * terms["pos"] + w_rot * terms["rot"] + w_release * terms["release"], terms
+
+
+def __getattr__(name: str) -> Any:
+    """``labkit.policy.load_policy``, deprecated: it moved to :mod:`labkit.checkpoints` in 0.7 (goes in 0.9)."""
+    if name == "load_policy":
+        import importlib
+        import warnings
+
+        warnings.warn("labkit.policy.load_policy is deprecated and will be removed in labkit 0.9: use "
+                      "labkit.checkpoints.load_policy (or labkit.load_policy)", DeprecationWarning, stacklevel=2)
+        # by name, when the alias is asked for: labkit.checkpoints imports this module (no top-level import)
+        return importlib.import_module("labkit.checkpoints").load_policy
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
