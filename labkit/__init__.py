@@ -11,7 +11,7 @@ __all__ = ["ActionError", "Instruction", "InstructionError", "PutInEnv", "parse_
            "InstructionPanel", "RolloutReplay",
            "Oracle", "collect_demos", "DemoDataset", "ObjectEmbedding", "stack_frames", "LanguageEncoder",
            "Policy", "load_policy", "train", "evaluate"]
-__version__ = "0.7.0"
+__version__ = "0.8.0"
 
 
 def _register() -> None:
@@ -37,11 +37,4 @@ def __getattr__(name: str):
         import importlib
 
         return getattr(importlib.import_module(_LAZY[name]), name)
-    if name == "checks":  # deprecated (labkit 0.8 drops it): the checks are labkit.course.checks
-        import importlib
-        import warnings
-
-        warnings.warn("labkit.checks is deprecated and will be removed in labkit 0.8: use labkit.course.checks "
-                      "(from labkit.course import checks)", DeprecationWarning, stacklevel=2)
-        return importlib.import_module("labkit.course.checks")
     raise AttributeError(f"module 'labkit' has no attribute {name!r}")

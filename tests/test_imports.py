@@ -97,6 +97,8 @@ def module_imports(name: str, path: Path, known: set[str]) -> list[Import]:
     """Every import of one module: at its top, inside functions, and literal ``import_module`` calls that
     run when it is imported (the alias modules'). Imports under ``if TYPE_CHECKING:`` never run: left out."""
     source = path.read_text(encoding="utf-8")
+    tree = ast.parse(source, str(path))
+    said_once = states_why_it_defers(ast.get_docstring(tree))
     comments = comment_lines(source)
     lines = source.splitlines()
     is_package = path.name == "__init__.py"
@@ -115,7 +117,8 @@ def module_imports(name: str, path: Path, known: set[str]) -> list[Import]:
                 in_group = isinstance(previous, (ast.Import, ast.ImportFrom))  # only blank lines between
                 group_commented = own_comment(statement) or (in_group and group_commented)
                 for target in _resolve(statement, name, is_package, known):
-                    found.append(Import(name, target, statement.lineno, in_function, group_commented))
+                    found.append(Import(name, target, statement.lineno, in_function,
+                                        group_commented or (in_function and said_once)))
             elif isinstance(statement, ast.If) and _is_type_checking(statement.test):
                 visit(statement.orelse, in_function)
             else:
@@ -135,8 +138,20 @@ def module_imports(name: str, path: Path, known: set[str]) -> list[Import]:
                                     found.append(Import(name, target, call.lineno, False, True))
             previous = statement
 
-    visit(ast.parse(source, str(path)).body, False)
+    visit(tree.body, False)
     return found
+
+
+#: How a module's docstring says once why its functions import what they import (``__main__``'s
+#: commands: torch only for those that need it), instead of one comment per import.
+DEFERRED_IMPORTS_PARAGRAPH = "Imports inside functions:"
+
+
+def states_why_it_defers(docstring: str | None) -> bool:
+    """Whether a module's docstring has a paragraph that starts with :data:`DEFERRED_IMPORTS_PARAGRAPH` and says why."""
+    paragraphs = (docstring or "").split("\n\n")
+    return any(part.strip().startswith(DEFERRED_IMPORTS_PARAGRAPH)
+               and any(c.isalpha() for c in part.strip()[len(DEFERRED_IMPORTS_PARAGRAPH):]) for part in paragraphs)
 
 
 def _is_type_checking(test: ast.expr) -> bool:
@@ -234,8 +249,16 @@ def test_the_walk_sees_every_module_and_the_imports_inside_functions():
     assert {"labkit", "labkit.rollouts", "labkit.course.checks", "labkit.course.checks.env"} <= set(graph)
     assert any(e.target == "labkit.rollouts" and not e.in_function for e in graph["labkit.oracle"])
     assert any(e.in_function for edges in graph.values() for e in edges)
-    # the aliases' import-time import_module calls are edges: labkit.checks -> labkit.course.checks
-    assert any(e.target == "labkit.course.checks" for e in graph["labkit.checks"])
+
+
+def test_an_import_module_call_at_import_time_is_an_edge(tmp_path):
+    """An alias module's ``sys.modules[__name__] = importlib.import_module("labkit.b")`` imports labkit.b."""
+    root = tmp_path / "labkit"
+    root.mkdir()
+    (root / "__init__.py").write_text("")
+    (root / "b.py").write_text("")
+    (root / "alias.py").write_text('import importlib\nimport sys\n\nsys.modules[__name__] = importlib.import_module("labkit.b")\n')
+    assert [e.target for e in import_graph(root)["labkit.alias"]] == ["labkit.b"]
 
 
 def test_a_circle_is_found_and_named(tmp_path):
@@ -284,6 +307,11 @@ def test_the_why_check_reads_comments_where_they_are(tmp_path):
     found = {(i.line, i.target): i.commented for i in deferred_imports(root)}
     assert found == {(2, "torch"): False, (5, "torch"): True, (9, "torch"): True, (11, "labkit.m"): True,
                      (13, "nbformat"): False, (16, "matplotlib"): False}
+    (root / "once.py").write_text('"""A module.\n\nImports inside functions: torch only where it is used.\n"""\n\n'
+                                  "def f():\n    import torch\n")
+    (root / "empty.py").write_text('"""Imports inside functions:\n"""\n\ndef f():\n    import torch\n')
+    said = {i.module: i.commented for i in deferred_imports(root) if i.module in ("labkit.once", "labkit.empty")}
+    assert said == {"labkit.once": True, "labkit.empty": False}  # once, in the docstring, with a reason
 
 
 @pytest.mark.parametrize("module", TORCH_FREE)

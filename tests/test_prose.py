@@ -106,8 +106,8 @@ def matches(stated: list[float], value: list[float], phrase: str) -> bool:
     return all(math.isclose(s, round(v, d), abs_tol=10.0 ** -d / 2) for s, v, d in zip(stated, value, decimals))
 
 
-#: labkit's deprecated aliases (a warning on import) and its command line: not in the facts' scope.
-NOT_IN_SCOPE = {"__main__", "cache", "coursekit", "checks"}
+#: labkit's command line: not in the facts' scope.
+NOT_IN_SCOPE = {"__main__"}
 
 
 def labkit_namespace() -> dict:

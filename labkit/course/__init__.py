@@ -16,7 +16,6 @@ this package holds what only the course uses:
   gradescope``): the bundle, and the grader its ``run_autograder`` calls.
 - :mod:`labkit.course.summary`: the course in one table (notebook 08's last section).
 
-The old names ``labkit.coursekit``, ``labkit.cache`` and ``labkit.checks`` are deprecated aliases of
-these modules (the same module objects; importing one warns) and go in labkit 0.8, as does
-``labkit.course.coursekit.exercise`` (now ``labkit.course.checks.exercise``).
+labkit 0.8 removed the old names ``labkit.coursekit``, ``labkit.cache`` and ``labkit.checks``
+(deprecated aliases of these modules since 0.7; CHANGELOG.md).
 """

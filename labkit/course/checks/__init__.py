@@ -23,8 +23,7 @@ lkenv.release_rule)``: :func:`exercise` uses labkit's version while the exercise
 One module per notebook, named after the stage it checks: notebook 01's checks are in
 ``labkit/course/checks/env.py``, notebook 04's in ``labkit/course/checks/embedding.py``, notebook 08's in ``generalization.py``, notebook 09's in ``dagger.py``; what they share (the
 error, tolerances, wording, the time limit) is in ``labkit/course/checks/common.py``. Every check is imported
-here, so ``labkit.course.checks.check_...`` is the name a notebook uses (``labkit.checks``, its alias,
-is deprecated and goes in labkit 0.8).
+here, so ``labkit.course.checks.check_...`` is the name a notebook uses.
 """
 
 from labkit.course.checks.common import CheckFailed
