@@ -51,7 +51,7 @@ def test_the_notebooks_cache_folders_keep_their_names(tmp_cache, monkeypatch):
     import labkit.dataset
     import labkit.training
 
-    monkeypatch.setattr(labkit, "__version__", "0.6.0")  # the names were recorded with it
+    monkeypatch.setattr(cache, "CACHE_VERSION", "0.6.0")  # the names were recorded with it
     named = []
     monkeypatch.setattr(labkit.dataset, "collect_demos", lambda path, *a, **k: named.append(Path(path).name))
     monkeypatch.setattr(labkit.training, "train", lambda *a, out, **k: named.append(Path(out).name))
@@ -62,6 +62,11 @@ def test_the_notebooks_cache_folders_keep_their_names(tmp_cache, monkeypatch):
         for config in ("ours", "no_embedding", "no_stacking"):
             cache.cached_train(config, demos, device="cpu")
     assert named == NOTEBOOK_FOLDERS
+
+
+def test_a_release_that_changes_no_result_keeps_the_cache():
+    """labkit 0.8's caches are 0.7's: the folder the notebooks print (04-06) and a student's data/cache/ hold."""
+    assert cache.demos_folder().name == "demos-7287f376aca5"
 
 
 def test_demos_hit_and_miss(tmp_cache, capsys):

@@ -3,7 +3,7 @@
 Why: notebooks 04–06 each need demonstrations and small trained policies, and every notebook runs
 twice under ``pytest --nbval`` (the instructor copy, then the student copy). A folder named by a
 hash of *everything that decides the result* (the settings as sorted JSON, plus the labkit
-version) can be reused by any later notebook that asks for the same thing, and a change of any
+version that last changed a result, :data:`CACHE_VERSION`) can be reused by any later notebook that asks for the same thing, and a change of any
 setting lands in a new folder instead of silently reusing stale work.
 
 Both helpers are thin: :func:`labkit.collect_demos` and :func:`labkit.training.train` already
@@ -62,9 +62,16 @@ def cache_dir() -> Path:
     return Path(override) if override else data_dir() / "cache"
 
 
+#: The labkit version a cache folder's name is hashed with: the last release that changed what a
+#: collection or a training run produces. Not ``labkit.__version__``: 0.8 changed neither, and a
+#: student's data/cache/ (and the folder names notebooks 04-06 print) must outlive such a release.
+#: Set it to the new version in a release that changes their results.
+CACHE_VERSION = "0.7.0"
+
+
 def settings_hash(settings: dict[str, Any]) -> str:
-    """A short hash of ``settings`` (JSON, sorted keys) and the labkit version."""
-    text = json.dumps({"settings": settings, "labkit_version": labkit.__version__}, sort_keys=True, default=str)
+    """A short hash of ``settings`` (JSON, sorted keys) and :data:`CACHE_VERSION`."""
+    text = json.dumps({"settings": settings, "labkit_version": CACHE_VERSION}, sort_keys=True, default=str)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:HASH_CHARS]
 
 
