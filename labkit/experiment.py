@@ -41,7 +41,6 @@ TEST_SEED = 2_000_000
 PAPER_TABLE2 = {"paper": 0.85, "no_embedding": 0.03, "paper_no_stacking": 0.825}
 #: The paper's note on `ours`: about 70 % on average after epoch 200.
 PAPER_OURS_AVERAGE = 0.70
-PAPER_HARDWARE = "NVIDIA RTX 2080 Ti, 450 epochs per row (about 8 hours)"
 RESULTS_FORMAT = 1
 #: Held-out episodes notebook 07 rolls out live, and its homework's sweep (about 10 s at 64x128).
 NOTEBOOK_LIVE_EPISODES = 3

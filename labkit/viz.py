@@ -347,24 +347,6 @@ def success_curves(table: Mapping, paper: Mapping[str, float] | None = None) -> 
     return _finish(fig)
 
 
-def failure_cases(rollouts: Sequence, view: str = "top", max_frames: int = 5) -> Figure:
-    """Figure 4: failed rollouts, one row each, their frames left to right, with instruction and outcome."""
-    if not rollouts:
-        raise ValueError("no rollouts to show (a row with no failures has nothing to draw)")
-    if view not in ("top", "front"):
-        raise ValueError(f"view must be 'top' or 'front', got {view!r}")
-    cols = min(max_frames, max(len(r.observations) for r in rollouts))
-    fig = plt.figure(figsize=(2.3 * cols, 1.6 * len(rollouts)), constrained_layout=True)
-    for rollout, sub in zip(rollouts, np.atleast_1d(fig.subfigures(len(rollouts), 1))):
-        sub.suptitle(f"{rollout.instruction!r} (seed {rollout.seed}): {rollout_outcome(rollout)}", fontsize=8)
-        for t, ax in enumerate(sub.subplots(1, cols)):
-            ax.set_axis_off()
-            if t < len(rollout.observations):
-                ax.imshow(rollout.observations[t][f"rgb_{view}"])
-                ax.set_title("start" if t == 0 else f"after action {t}", fontsize=7)
-    return _finish(fig)
-
-
 # --------------------------------------------------------------------------- keypoints and failures
 
 #: Colours of the K keypoints in overlays (one per query), and the marker sizes, points.
