@@ -39,13 +39,13 @@ import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from labkit import __version__
 from labkit.argcheck import is_int, seed_int, shown
-from labkit import episodes as ep
+from labkit import episodes
 from labkit import oracle as oracle_module
 from labkit.demofolder import (
     MAX_DEMOS,
@@ -209,8 +209,8 @@ def algorithm_1(env: PutInEnv, n: int, seed: int = 0) -> tuple[list[tuple[int, l
     failed: list[int] = []
     attempt = 0
     while len(kept) < n:
-        observations, actions, infos = ep.run_episode(env, seed=episode_seed(seed, attempt))
-        if ep.failure_reason(actions, infos) is None:
+        observations, actions, infos = episodes.run_episode(env, seed=episode_seed(seed, attempt))
+        if episodes.failure_reason(actions, infos) is None:
             kept.append((attempt, observations, actions))
         else:
             failed.append(attempt)
@@ -259,19 +259,16 @@ class CollectionSummary:
         return (f"this run: {self.new_attempts} new attempt(s), {self.seconds:.1f} s, {self.demos_per_s:.2f} demos/s "
                 f"with {self.workers} worker(s); peak RSS per worker {rss} MiB")
 
-    def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
 
 class _WorkerContext(multiprocessing.context.SpawnContext):
     """The spawn context, making :class:`labkit.episodes.WorkerProcess` es and keeping them to stop them."""
 
     def __init__(self) -> None:
         super().__init__()
-        self.processes: list[ep.WorkerProcess] = []
+        self.processes: list[episodes.WorkerProcess] = []
 
-    def Process(self, *args: Any, **kwargs: Any) -> ep.WorkerProcess:  # noqa: N802 (the context API's name)
-        process = ep.WorkerProcess(*args, **kwargs)
+    def Process(self, *args: Any, **kwargs: Any) -> episodes.WorkerProcess:  # noqa: N802 (the context API's name)
+        process = episodes.WorkerProcess(*args, **kwargs)
         self.processes.append(process)
         return process
 
@@ -283,14 +280,14 @@ def _attempt_results(todo: Iterator[int], env_kwargs: dict[str, Any], folder: Pa
     ``rss`` gets each process's peak memory as it reports, ``started`` the ids of the processes started.
     """
     if workers == 1:
-        ep.init_worker(env_kwargs, str(folder), seed)
+        episodes.init_worker(env_kwargs, str(folder), seed)
         try:
             for attempt in todo:
-                k, reason, pid, mib = ep.run_attempt(attempt)
+                k, reason, pid, mib = episodes.run_attempt(attempt)
                 rss[pid] = mib
                 yield k, reason
         finally:
-            ep.close_worker()
+            episodes.close_worker()
         return
     # spawn: pybullet's C state does not survive fork reliably, and spawn works on every OS. Its
     # workers do not re-run the caller's script (episodes.WorkerProcess), so a script without the
@@ -298,13 +295,13 @@ def _attempt_results(todo: Iterator[int], env_kwargs: dict[str, Any], folder: Pa
     # BrokenProcessPool (multiprocessing.Pool would start new ones forever), said as WorkersDiedError.
     # Each worker ends itself when this process is gone, however it ends (episodes.exit_with_parent).
     context = _WorkerContext()
-    pool = ProcessPoolExecutor(workers, mp_context=context, initializer=ep.init_pool_worker,
+    pool = ProcessPoolExecutor(workers, mp_context=context, initializer=episodes.init_pool_worker,
                                initargs=(env_kwargs, str(folder), seed))
     pending: collections.deque[Future] = collections.deque()
     done = 0
     try:
         for attempt in todo:
-            pending.append(pool.submit(ep.run_attempt, attempt))
+            pending.append(pool.submit(episodes.run_attempt, attempt))
             if len(pending) < workers * QUEUE_PER_WORKER:
                 continue
             yield _take(pending, rss)
@@ -453,8 +450,8 @@ def collect(path: str | Path, n: int, seed: int = 0, workers: int = 1,
                 "stopped and the files on disk are whole: run the same command again to resume")
 
     with _sigterm_ends_the_run(stopped), _writing(folder):
-        meta, episodes, failed = _open_folder(folder, settings, int(n), (index, count))
-        kept = set(episodes)
+        meta, episode_files, failed = _open_folder(folder, settings, int(n), (index, count))
+        kept = set(episode_files)
         start = time.perf_counter()
         rss: dict[int, float] = {}
         new_attempts = new_failed = 0
@@ -507,7 +504,7 @@ def _open_folder(folder: Path, settings: dict[str, Any], n: int,
     complete are not an error here: resuming re-collects them.
     """
     meta_path = folder / META_FILE
-    episodes: dict[int, Path] = {}
+    episode_files: dict[int, Path] = {}
     failed: dict[int, str] = {}
     if os.path.lexists(meta_path):
         old = read_meta(folder)
@@ -523,7 +520,7 @@ def _open_folder(folder: Path, settings: dict[str, Any], n: int,
             raise SettingsMismatchError(f"{folder} holds shard {_shard_text(meta_shard(old))}, this run asks "
                                         f"for shard {_shard_text(shard)}; use a folder per shard")
         contents = read_folder(folder, old)
-        episodes, failed = dict(contents.episodes), dict(contents.failed)
+        episode_files, failed = dict(contents.episodes), dict(contents.failed)
     else:
         _refuse_a_foreign_folder(folder)  # again, now that no other run writes it
     meta = {"settings": settings, "n": n, "labkit_version": __version__}
@@ -533,7 +530,7 @@ def _open_folder(folder: Path, settings: dict[str, Any], n: int,
         write_json(meta_path, {**meta, "complete": False})
     except OSError as error:
         raise cannot_write(folder, error) from None
-    return meta, episodes, failed
+    return meta, episode_files, failed
 
 
 def _decisions(folder: Path, env_kwargs: dict[str, Any], seed: int, workers: int, shard: tuple[int, int],
