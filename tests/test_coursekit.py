@@ -503,9 +503,6 @@ def test_execute_notebook_drops_widget_state(tmp_path: Path) -> None:
 
 # --------------------------------------------------------------------------- the course's notebooks
 
-#: Notebooks whose exercises and homework are still to be written (xfail, strict: remove the entry
-#: once the notebook follows the course kit's structure).
-PENDING: dict[str, str] = {}
 COURSE = sorted((REPO / "solutions").glob("[0-9][0-9]_*.ipynb"))
 
 
@@ -539,9 +536,7 @@ def _structure(nb: nbformat.NotebookNode) -> tuple[list[str], list[str], bool]:
     return called, problems, homework
 
 
-@pytest.mark.parametrize("path", [
-    pytest.param(p, id=p.name, marks=[pytest.mark.xfail(strict=True, reason=PENDING[p.name])] if p.name in PENDING else [])
-    for p in COURSE])
+@pytest.mark.parametrize("path", COURSE, ids=[p.name for p in COURSE])
 def test_notebook_has_checked_exercises_and_homework(path: Path) -> None:
     """2-4 exercises, each followed by its labkit.course.checks cell (tagged to raise), then a homework."""
     called, problems, homework = _structure(nbformat.read(path, as_version=4))
