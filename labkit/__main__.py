@@ -14,21 +14,30 @@ Commands:
 * ``notebooks``: the student copies from solutions/, optionally executed.
 
 Each command's options: ``--help``.
+
+Each command is a row of :data:`COMMANDS`: the function that builds its parser and the one that
+runs what the parser read. ``notebooks``, ``challenge`` and ``gradescope`` read their own
+arguments, in their module's ``main(argv)``.
+
+Imports inside functions: torch (and the labkit modules that need it), matplotlib and nbformat
+are imported by the commands that use them, so ``rollout``, ``collect`` and the usage line start
+without them.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import re
 import sys
 from pathlib import Path
+from typing import Callable
 
 from labkit.argcheck import (MAX_SEED, Parser, SettingError, check_paths, cli_int, existing_file, existing_folder,
                              output_file, output_folder, refuse)
-# torch-free modules every command may use (importing labkit already loads the simulator);
-# the commands that need torch, matplotlib or nbformat import those where they run
+# torch-free modules every command may use (importing labkit already loads the simulator)
 from labkit.atomic import atomic_write, write_text
 from labkit.bench import bench_demos, bench_env, bench_train, print_env_bench, print_train_bench
 from labkit.catalog import InstructionError
@@ -64,7 +73,6 @@ def _image_size_option(parser: argparse.ArgumentParser, help: str = "camera imag
 
 def _device(text: str):
     """``--device``: a torch device labkit.devices.resolve_device accepts and this machine has."""
-    # torch only where a command needs it: rollout and collect start without it
     from labkit.devices import resolve_device
 
     try:
@@ -74,7 +82,6 @@ def _device(text: str):
 
 
 def _device_option(parser: argparse.ArgumentParser, what: str) -> None:
-    # torch only where a command needs it: rollout and collect start without it
     from labkit.devices import AUTO_PICKS, DEVICE_NAMES
 
     parser.add_argument("--device", type=_device, default="auto", metavar="|".join(DEVICE_NAMES),
@@ -83,18 +90,15 @@ def _device_option(parser: argparse.ArgumentParser, what: str) -> None:
 
 def _note_device(device, recipe=None, processes: int = 1) -> None:
     """``device: cpu (bf16 autocast)`` on stderr, once (it varies by machine): what a command runs on."""
-    # torch only where a command needs it: rollout and collect start without it
     from labkit.devices import describe
 
     autocast = None
     if recipe is not None:
-        # torch only where a command needs it: rollout and collect start without it
         from labkit.training import autocast_dtype, get_recipe
 
         autocast = autocast_dtype(get_recipe(recipe), device)
     each = ""
     if processes > 1 and device.type == "cpu":
-        # torch only where a command needs it: rollout and collect start without it
         from labkit.distributed import cpu_threads
 
         local = int(os.environ.get("LOCAL_WORLD_SIZE", str(processes)))
@@ -102,35 +106,9 @@ def _note_device(device, recipe=None, processes: int = 1) -> None:
     note(f"device: {describe(device, autocast)}" + (f", {processes} processes{each}" if processes > 1 else ""))
 
 
-def _config_names() -> list[str]:
-    # torch only where a command needs it: rollout and collect start without it
+def _bench_parser() -> Parser:
     from labkit.policy import CONFIGS
 
-    return list(CONFIGS)
-
-
-def _recipe_names() -> list[str]:
-    # torch only where a command needs it: rollout and collect start without it
-    from labkit.training import RECIPES
-
-    return list(RECIPES)
-
-
-def _generalization_rows() -> tuple[str, ...]:
-    # torch only where a command needs it: rollout and collect start without it
-    from labkit.generalization import ROW_NAMES
-
-    return ROW_NAMES
-
-
-def _table2_rows() -> tuple[str, ...]:
-    # torch only where a command needs it: rollout and collect start without it
-    from labkit.experiment import TABLE2_ROWS
-
-    return TABLE2_ROWS
-
-
-def _bench(argv: list[str]) -> int:
     parser = Parser(prog="python -m labkit bench", description="Print speed figures.")
     parser.add_argument("what", choices=["env", "demos", "train"],
                         help="env: reset, step, render and episode times and the pybullet build; demos: collection speed, 1 and 2 workers; "
@@ -139,8 +117,11 @@ def _bench(argv: list[str]) -> int:
     _image_size_option(parser)
     parser.add_argument("--distractors", type=cli_int(0, MAX_DISTRACTORS), default=DEFAULT_DISTRACTORS,
                         help=f"distractors per scene, 0-{MAX_DISTRACTORS} (default: %(default)s)")
-    parser.add_argument("--config", default="ours", choices=_config_names())
-    args = parser.parse_args(argv)
+    parser.add_argument("--config", default="ours", choices=list(CONFIGS))
+    return parser
+
+
+def _bench(parser: Parser, args: argparse.Namespace) -> int:
     if args.what == "train":
         print_train_bench(bench_train(args.config), args.config)
         return 0
@@ -153,7 +134,7 @@ def _bench(argv: list[str]) -> int:
     return 0
 
 
-def _rollout(argv: list[str]) -> int:
+def _rollout_parser() -> Parser:
     parser = Parser(
         prog="python -m labkit rollout",
         description="Run the oracle on one episode, headless: print each action, save a film strip.",
@@ -164,7 +145,10 @@ def _rollout(argv: list[str]) -> int:
     _image_size_option(parser)
     parser.add_argument("--save", metavar="PNG",
                         help="write both views of every step as a film strip (.png unless another format's suffix)")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def _rollout(parser: Parser, args: argparse.Namespace) -> int:
     check_paths(parser, args, save=_film_path)
 
     try:
@@ -181,11 +165,9 @@ def _rollout(argv: list[str]) -> int:
         print(f"action {t}: pos ({pos}) m, release {action['release']} -> holding {info['holding']}, "
               f"{info['physics_steps']} physics steps")
     if args.save:
-        # matplotlib only for --save: the episode itself runs without it
         import matplotlib
 
         matplotlib.use("Agg")
-        # matplotlib only for --save: the episode itself runs without it
         from labkit import viz
 
         with atomic_write(args.save) as file:
@@ -199,7 +181,6 @@ def _rollout(argv: list[str]) -> int:
 
 def _film_path(text: str, name: str = "save") -> Path:
     """``--save``: a file in a writable folder, its suffix a format matplotlib writes (none: .png, as matplotlib adds)."""
-    # matplotlib only for --save: the episode itself runs without it
     from matplotlib.backend_bases import FigureCanvasBase
 
     if Path(text).is_dir():
@@ -221,7 +202,7 @@ def _shard(text: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"expected K/N with 0 <= K < N (e.g. 0/3), got {text!r}") from None
 
 
-def _collect(argv: list[str]) -> int:
+def _collect_parser() -> Parser:
     parser = Parser(
         prog="python -m labkit collect",
         description="Algorithm 1: keep N successful oracle episodes in a folder. Run it again on the "
@@ -236,7 +217,10 @@ def _collect(argv: list[str]) -> int:
                         help="collect only shard K of N (attempts K, K+N, ...), e.g. one job of a Slurm array")
     parser.add_argument("--merge", nargs="+", metavar="FOLDER",
                         help="join the folders of shards 0..N-1 into --out instead of collecting")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def _collect(parser: Parser, args: argparse.Namespace) -> int:
     check_paths(parser, args, out=output_folder, merge=existing_folder)
 
     try:
@@ -251,30 +235,9 @@ def _collect(argv: list[str]) -> int:
     return 0
 
 
-def _notebooks(argv: list[str]) -> int:
-    # nbformat and nbclient only for the notebooks command
-    from labkit.course import coursekit
-
-    return coursekit.main(argv)
-
-
-def _challenge(argv: list[str]) -> int:
-    # torch only where a command needs it: rollout and collect start without it
-    from labkit import challenge
-
-    return challenge.main(argv)
-
-
-def _gradescope(argv: list[str]) -> int:
-    # nbformat and nbclient only for the gradescope command
-    from labkit.course import gradescope
-
-    return gradescope.main(argv)
-
-
-def _train(argv: list[str]) -> int:
-    # torch only where a command needs it: rollout and collect start without it
-    from labkit.training import DEFAULT_RECIPE
+def _train_parser() -> Parser:
+    from labkit.policy import CONFIGS
+    from labkit.training import DEFAULT_RECIPE, RECIPES
 
     parser = Parser(prog="python -m labkit train",
                     description="Behavioural cloning on collected demonstrations (resumes in --out).")
@@ -282,10 +245,10 @@ def _train(argv: list[str]) -> int:
     parser.add_argument("--val-data", metavar="DIR",
                         help="held-out demonstrations (same image size, other seeds): each epoch records their "
                              "loss, val_loss, in history.json")
-    parser.add_argument("--config", required=True, choices=_config_names())
+    parser.add_argument("--config", required=True, choices=list(CONFIGS))
     parser.add_argument("--out", required=True,
                         help="run folder: last.pt, best.pt (with validation rollouts), history.json")
-    parser.add_argument("--recipe", default=DEFAULT_RECIPE, choices=_recipe_names(),
+    parser.add_argument("--recipe", default=DEFAULT_RECIPE, choices=list(RECIPES),
                         help=f"{DEFAULT_RECIPE} (default): minutes on a laptop; paper: §5.2 as published (a GPU job)")
     parser.add_argument("--epochs", type=_COUNT, help="at least 1 (default: the recipe's)")
     parser.add_argument("--eval-every", type=_COUNT_OR_NONE,
@@ -296,9 +259,11 @@ def _train(argv: list[str]) -> int:
                                 "episodes had)")
     parser.add_argument("--seed", type=_SEED, default=0)
     _device_option(parser, "training")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def _train(parser: Parser, args: argparse.Namespace) -> int:
     check_paths(parser, args, data=existing_folder, val_data=existing_folder, out=output_folder)
-    # torch only where a command needs it: rollout and collect start without it
     from labkit.checkpoints import CheckpointError
     from labkit.training import train
 
@@ -324,7 +289,7 @@ def _train(argv: list[str]) -> int:
     return 0
 
 
-def _evaluate(argv: list[str]) -> int:
+def _evaluate_parser() -> Parser:
     parser = Parser(prog="python -m labkit evaluate",
                     description="Roll a trained policy out; the last line is its success rate.")
     parser.add_argument("--checkpoint", required=True)
@@ -334,15 +299,15 @@ def _evaluate(argv: list[str]) -> int:
     parser.add_argument("--json", metavar="OUT",
                         help="also write the result as JSON (atomically; its folder must exist)")
     _device_option(parser, "the policy")
-    args = parser.parse_args(argv)
-    check_paths(parser, args, json=output_file)
-    import json
+    return parser
 
+
+def _evaluate(parser: Parser, args: argparse.Namespace) -> int:
+    check_paths(parser, args, json=output_file)
     try:
         task = Task.from_cli(args)
     except ValueError as error:  # a TaskError
         return refuse(error)
-    # torch only where a command needs it: rollout and collect start without it
     from labkit.checkpoints import CheckpointError, load_policy
 
     try:
@@ -363,9 +328,10 @@ def _evaluate(argv: list[str]) -> int:
     return 0
 
 
-def _experiment(argv: list[str]) -> int:
-    # torch only where a command needs it: rollout and collect start without it
-    from labkit.training import DEFAULT_RECIPE
+def _experiment_parser() -> Parser:
+    from labkit.experiment import TABLE2_ROWS
+    from labkit.generalization import ROW_NAMES
+    from labkit.training import DEFAULT_RECIPE, RECIPES
 
     parser = Parser(prog="python -m labkit experiment",
                     description="table2: reproduce the paper's Table 2 (collect or reuse 1000 demos, "
@@ -374,12 +340,12 @@ def _experiment(argv: list[str]) -> int:
                                 "other wordings, and on splits that hold combinations out; test "
                                 "100 held-out episodes per row (data/results/generalization.json).")
     parser.add_argument("what", choices=["table2", "generalization"])
-    parser.add_argument("--recipe", choices=_recipe_names(), help=f"table2 only (default: {DEFAULT_RECIPE})")
+    parser.add_argument("--recipe", choices=list(RECIPES), help=f"table2 only (default: {DEFAULT_RECIPE})")
     parser.add_argument("--epochs", type=_COUNT, help="table2: default the recipe's")
     parser.add_argument("--eval-every", type=_COUNT_OR_NONE,
                         help="table2: epochs between validation rollouts (0: none; default: the recipe's)")
     parser.add_argument("--rows", help="comma-separated (default: every row; table2: "
-                                       f"{','.join(_table2_rows())}; generalization: {','.join(_generalization_rows())})")
+                                       f"{','.join(TABLE2_ROWS)}; generalization: {','.join(ROW_NAMES)})")
     parser.add_argument("--demos", help="table2: demonstration folder (default: data/demos_64x128 for the fast recipe, "
                                         "data/demos at 128x256)")
     parser.add_argument("--baseline", metavar="CHECKPOINT",
@@ -388,44 +354,67 @@ def _experiment(argv: list[str]) -> int:
     parser.add_argument("--runs", help="training run folders (default: runs/table2 or runs/generalization)")
     parser.add_argument("--workers", type=_COUNT, default=2, help="collection processes (default: %(default)s)")
     _device_option(parser, "training")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def _experiment(parser: Parser, args: argparse.Namespace) -> int:
+    """Every setting checked (a baseline checkpoint loaded) before hours of work, then the table."""
+    from labkit.training import DEFAULT_RECIPE
+
     args.runs = args.runs or f"runs/{args.what}"  # the default's folder is checked too
     check_paths(parser, args, demos=output_folder, baseline=existing_file, results=output_folder, runs=output_folder)
-    other = {"table2": ("baseline",), "generalization": ("recipe", "epochs", "eval_every", "demos")}[args.what]
-    given = [f"--{name.replace('_', '-')}" for name in other if getattr(args, name) is not None]
-    if given:
-        return refuse(f"{', '.join(given)}: not an option of experiment {args.what} (see --help)")
-    if args.baseline is not None:
-        # torch only where a command needs it: rollout and collect start without it
-        from labkit.checkpoints import CheckpointError, load_policy
-
-        try:
-            load_policy(args.baseline)  # a checkpoint it can test, known before hours of training
-        except CheckpointError as error:
-            return refuse(error)
+    refused = _refuse_other_experiments_options(args) or _refuse_a_bad_baseline(args.baseline)
+    if refused is not None:
+        return refused
     _note_device(args.device, args.recipe or DEFAULT_RECIPE)
     rows = tuple(r.strip() for r in args.rows.split(",") if r.strip()) if args.rows else None
     try:
-        if args.what == "generalization":
-            # torch only where a command needs it: rollout and collect start without it
-            from labkit.generalization import ROW_NAMES, format_results, run_generalization
-
-            table = run_generalization(results=args.results, runs=args.runs,
-                                       rows=rows or ROW_NAMES, workers=args.workers, baseline=args.baseline,
-                                       device=args.device)
-            print(format_results(table))
-            return 0
-        # torch only where a command needs it: rollout and collect start without it
-        from labkit.experiment import TABLE2_ROWS, format_table, run_table2
-
-        table = run_table2(demos=args.demos, results=args.results, runs=args.runs,
-                           recipe=args.recipe, epochs=args.epochs, eval_every=args.eval_every, workers=args.workers,
-                           rows=rows or TABLE2_ROWS, device=args.device)
+        print(_generalization(args, rows) if args.what == "generalization" else _table2(args, rows))
     except (ValueError, FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    print(format_table(table))
     return 0
+
+
+#: The options of one experiment that the other does not take.
+_OTHER_EXPERIMENTS_OPTIONS = {"table2": ("baseline",), "generalization": ("recipe", "epochs", "eval_every", "demos")}
+
+
+def _refuse_other_experiments_options(args: argparse.Namespace) -> int | None:
+    """Exit 2 where the other experiment's options are given (``experiment generalization --epochs 3``)."""
+    given = [f"--{name.replace('_', '-')}" for name in _OTHER_EXPERIMENTS_OPTIONS[args.what]
+             if getattr(args, name) is not None]
+    return refuse(f"{', '.join(given)}: not an option of experiment {args.what} (see --help)") if given else None
+
+
+def _refuse_a_bad_baseline(baseline: Path | None) -> int | None:
+    """Exit 2 where ``--baseline`` is no checkpoint labkit can test, known before hours of training."""
+    if baseline is None:
+        return None
+    from labkit.checkpoints import CheckpointError, load_policy
+
+    try:
+        load_policy(baseline)
+    except CheckpointError as error:
+        return refuse(error)
+    return None
+
+
+def _generalization(args: argparse.Namespace, rows: tuple[str, ...] | None) -> str:
+    """``experiment generalization``: the table, formatted."""
+    from labkit.generalization import ROW_NAMES, format_results, run_generalization
+
+    return format_results(run_generalization(results=args.results, runs=args.runs, rows=rows or ROW_NAMES,
+                                             workers=args.workers, baseline=args.baseline, device=args.device))
+
+
+def _table2(args: argparse.Namespace, rows: tuple[str, ...] | None) -> str:
+    """``experiment table2``: the paper's Table 2, formatted."""
+    from labkit.experiment import TABLE2_ROWS, format_table, run_table2
+
+    return format_table(run_table2(demos=args.demos, results=args.results, runs=args.runs, recipe=args.recipe,
+                                   epochs=args.epochs, eval_every=args.eval_every, workers=args.workers,
+                                   rows=rows or TABLE2_ROWS, device=args.device))
 
 
 def _budgets(text: str) -> tuple[int, ...]:
@@ -444,9 +433,9 @@ def _fraction(text: str) -> float:
         raise SettingError(f"must be a number, e.g. 0.5, got {text!r}") from None
 
 
-def _dagger(argv: list[str]) -> int:
-    # torch only where a command needs it: rollout and collect start without it
+def _dagger_parser() -> Parser:
     from labkit import dagger
+    from labkit.policy import CONFIGS
 
     cli, notebook = dagger.CLI_SCALE, dagger.NOTEBOOK_SCALE
     parser = Parser(prog="python -m labkit dagger",
@@ -472,7 +461,7 @@ def _dagger(argv: list[str]) -> int:
     parser.add_argument("--eval-episodes", type=_COUNT, help="held-out test episodes per policy (default: the scale's)")
     parser.add_argument("--train-samples", type=_COUNT,
                         help="samples each training run sees, small data repeated per epoch (default: the scale's)")
-    parser.add_argument("--config", choices=_config_names(), help="the policy (default: the scale's)")
+    parser.add_argument("--config", choices=list(CONFIGS), help="the policy (default: the scale's)")
     parser.add_argument("--distractors", type=cli_int(0, MAX_DISTRACTORS),
                         help=f"distractors per scene, 0-{MAX_DISTRACTORS} (default: the scale's)")
     parser.add_argument("--seed", type=_SEED, help="demonstrations' collection seed and training seed (default: the scale's)")
@@ -480,7 +469,12 @@ def _dagger(argv: list[str]) -> int:
     parser.add_argument("--results", help=f"results JSON, written atomically (default: {dagger.default_results(cli.name)}; "
                                           f"{notebook.name} scale: {dagger.default_results(notebook.name)})")
     _device_option(parser, "training")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def _dagger(parser: Parser, args: argparse.Namespace) -> int:
+    from labkit import dagger
+
     args.results = args.results or dagger.default_results(args.scale)
     check_paths(parser, args, out=output_folder, results=output_file)
     given = {"budgets": args.budgets, "rounds": args.rounds, "demo_share": args.demo_share, "beta": args.beta,
@@ -501,10 +495,41 @@ def _dagger(argv: list[str]) -> int:
     return 0
 
 
-COMMANDS = {
-    "rollout": _rollout, "collect": _collect, "train": _train, "evaluate": _evaluate,
-    "bench": _bench, "notebooks": _notebooks, "experiment": _experiment, "challenge": _challenge,
-    "gradescope": _gradescope, "dagger": _dagger,
+def _notebooks(argv: list[str]) -> int:
+    from labkit.course import coursekit
+
+    return coursekit.main(argv)
+
+
+def _challenge(argv: list[str]) -> int:
+    from labkit import challenge
+
+    return challenge.main(argv)
+
+
+def _gradescope(argv: list[str]) -> int:
+    from labkit.course import gradescope
+
+    return gradescope.main(argv)
+
+
+def _command(build: Callable[[], Parser], run: Callable[[Parser, argparse.Namespace], int]) -> Callable[[list[str]], int]:
+    """A command of this module: its parser, then its runner on what the parser read."""
+
+    def command(argv: list[str]) -> int:
+        parser = build()
+        return run(parser, parser.parse_args(argv))
+
+    return command
+
+
+#: Each command: what ``python -m labkit <command> ARGS`` calls with ARGS (also the usage line's order).
+COMMANDS: dict[str, Callable[[list[str]], int]] = {
+    "rollout": _command(_rollout_parser, _rollout), "collect": _command(_collect_parser, _collect),
+    "train": _command(_train_parser, _train), "evaluate": _command(_evaluate_parser, _evaluate),
+    "bench": _command(_bench_parser, _bench), "notebooks": _notebooks,
+    "experiment": _command(_experiment_parser, _experiment), "challenge": _challenge, "gradescope": _gradescope,
+    "dagger": _command(_dagger_parser, _dagger),
 }
 
 
