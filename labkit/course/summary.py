@@ -49,47 +49,11 @@ def course_summary(n_demos: int = cache.NOTEBOOK_DEMOS,
     image_size=image_size)``), the cached runs ``cached_train(name, demos)`` of notebooks 04 and 05
     with the notebooks' defaults, and ``data/results/table2.json`` and ``generalization.json``.
     """
-    # torch only when the table is asked for: the cache's runs are named by their precision
-    from labkit.experiment import load_table, results_path
-    from labkit.generalization import generalization_rows, load_results
-    from labkit.training import DEFAULT_RECIPE
-
-    folder = cache.demos_folder(n_demos, image_size=image_size)
-    demos = read_folder(folder, identities=False) if (folder / "meta.json").exists() else None
-    if demos is not None and not demos.meta["complete"]:
-        demos = None
-    runs: dict[str, dict[str, Any] | None] = dict.fromkeys(("ours", "no_embedding", "no_stacking"))
-    if demos is not None:
-        dataset = SimpleNamespace(meta=demos.meta, episodes=len(demos.episodes))  # what the run's hash reads
-        runs = {name: _history(cache.train_folder(name, dataset)) for name in runs}
-    kept, failed = (len(demos.episodes), len(demos.failed)) if demos is not None else (0, 0)
+    demos = _cached_demos(n_demos, image_size)
+    runs = _cached_runs(demos)
     ours = runs["ours"]
-
-    def both(other: str) -> str:
-        if ours is None or runs[other] is None:
-            return NOT_RUN
-        return f"ours {_wins(ours)} fresh episodes, {other} {_wins(runs[other])}"
-
+    kept, failed = (len(demos.episodes), len(demos.failed)) if demos is not None else (0, 0)
     results = cache.data_dir() / "results"
-    table2 = results_path(results, DEFAULT_RECIPE)
-    table2_rows = load_table(table2)["rows"] if table2.exists() else {}
-    if {"ours", "paper"} <= set(table2_rows):
-        row, paper = table2_rows["ours"], table2_rows["paper"]
-        low, high = success_interval(row["test_successes"], row["test_episodes"])
-        experiment = (f"ours {row['test_successes']}/{row['test_episodes']} held-out test episodes "
-                      f"({low:.0%}-{high:.0%}), the paper's network {paper['test_successes']}/{paper['test_episodes']}")
-    else:
-        experiment = NOT_RUN
-    robust = results / "generalization.json"
-    rows = generalization_rows(load_results(robust)) if robust.exists() else []
-    if rows:
-        robust_rows = [r for r in rows if r["training"] == "robust"] or rows  # the pairs and items runs are other policies
-        lowest = min(r["successes"] / r["episodes"] for r in robust_rows)
-        worst = [r for r in robust_rows if r["successes"] / r["episodes"] == lowest]  # ties named together
-        generalization = (f"the robust policy's lowest {'row' if len(worst) == 1 else 'rows'}, "
-                          f"{' and '.join(r['label'] for r in worst)}: {worst[0]['successes']}/{worst[0]['episodes']}")
-    else:
-        generalization = NOT_RUN
     config = ours["settings"]["config"] if ours is not None else None
     return [
         ("01", "a seeded scene, a suction tip to move, and the success test f_eval",
@@ -100,12 +64,70 @@ def course_summary(n_demos: int = cache.NOTEBOOK_DEMOS,
         ("03", "Algorithm 1: keep only the attempts f_eval accepts",
          f"{kept} demonstrations, {kept * ACTIONS_PER_EPISODE} transitions, {failed} failed attempts dropped"
          if demos is not None else NOT_RUN),
-        ("04", "the masks' ids as learned channels beside the image (the aligned input)", both("no_embedding")),
-        ("05", "frame stacking: older frames show what the arm hides now", both("no_stacking")),
+        ("04", "the masks' ids as learned channels beside the image (the aligned input)",
+         _versus(runs, "no_embedding")),
+        ("05", "frame stacking: older frames show what the arm hides now", _versus(runs, "no_stacking")),
         ("06", "a frozen language model reads the instruction; keypoints find the items it names",
          f"{config['language_dim']} numbers per instruction, {config['keypoints']} keypoints per view"
          if config else NOT_RUN),
-        ("07", "a success rate needs its interval, and a chosen checkpoint needs fresh test episodes", experiment),
+        ("07", "a success rate needs its interval, and a chosen checkpoint needs fresh test episodes",
+         _experiment(results)),
         ("08", "training data with crowds, look-alikes and other words; tests on what training never asked",
-         generalization),
+         _generalization(results)),
     ]
+
+
+def _cached_demos(n_demos: int, image_size: tuple[int, int]) -> Any:
+    """Notebook 04's cached demonstrations (a read folder), or None while the collection is missing or unfinished."""
+    folder = cache.demos_folder(n_demos, image_size=image_size)
+    demos = read_folder(folder, identities=False) if (folder / "meta.json").exists() else None
+    return demos if demos is not None and demos.meta["complete"] else None
+
+
+def _cached_runs(demos: Any) -> dict[str, dict[str, Any] | None]:
+    """The cached runs of notebooks 04 and 05 on ``demos``, by name (None: not run, or no demonstrations)."""
+    runs: dict[str, dict[str, Any] | None] = dict.fromkeys(("ours", "no_embedding", "no_stacking"))
+    if demos is None:
+        return runs
+    dataset = SimpleNamespace(meta=demos.meta, episodes=len(demos.episodes))  # what the run's hash reads
+    return {name: _history(cache.train_folder(name, dataset)) for name in runs}
+
+
+def _versus(runs: dict[str, dict[str, Any] | None], other: str) -> str:
+    """Our policy's wins beside the ablation ``other``'s, on the same fresh episodes."""
+    ours = runs["ours"]
+    if ours is None or runs[other] is None:
+        return NOT_RUN
+    return f"ours {_wins(ours)} fresh episodes, {other} {_wins(runs[other])}"
+
+
+def _experiment(results: Path) -> str:
+    """Notebook 07's held-out test of our policy and the paper's network (``table2.json``)."""
+    # torch only when the table is asked for: labkit.experiment and labkit.training import it
+    from labkit.experiment import load_table, results_path
+    from labkit.training import DEFAULT_RECIPE
+
+    table2 = results_path(results, DEFAULT_RECIPE)
+    rows = load_table(table2)["rows"] if table2.exists() else {}
+    if not {"ours", "paper"} <= set(rows):
+        return NOT_RUN
+    row, paper = rows["ours"], rows["paper"]
+    low, high = success_interval(row["test_successes"], row["test_episodes"])
+    return (f"ours {row['test_successes']}/{row['test_episodes']} held-out test episodes "
+            f"({low:.0%}-{high:.0%}), the paper's network {paper['test_successes']}/{paper['test_episodes']}")
+
+
+def _generalization(results: Path) -> str:
+    """Notebook 08's lowest row of the robust policy (``generalization.json``), ties named together."""
+    # torch only when the table is asked for: labkit.generalization imports it
+    from labkit.generalization import generalization_rows, load_results
+
+    robust = results / "generalization.json"
+    rows = generalization_rows(load_results(robust)) if robust.exists() else []
+    if not rows:
+        return NOT_RUN
+    robust_rows = [r for r in rows if r["training"] == "robust"] or rows  # the pairs and items runs are other policies
+    lowest = min(r["successes"] / r["episodes"] for r in robust_rows)
+    worst = [r for r in robust_rows if r["successes"] / r["episodes"] == lowest]  # ties named together
+    return (f"the robust policy's lowest {'row' if len(worst) == 1 else 'rows'}, "
+            f"{' and '.join(r['label'] for r in worst)}: {worst[0]['successes']}/{worst[0]['episodes']}")
