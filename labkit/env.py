@@ -64,7 +64,7 @@ PLACEMENT_GAP_M = 0.015
 PLACEMENT_TRY_BUDGET = 200
 #: Whole-layout restarts after the first attempt fails, before the grid fallback (a count, never a time).
 LAYOUT_RESTART_BUDGET = 8
-#: Most distractors per scene (the limit is labkit.tasks'; _check_fits proves the table holds them).
+#: Most distractors per scene (the limit is labkit.tasks'; check_fits proves the table holds them).
 MAX_DISTRACTORS = tasks.MAX_DISTRACTORS
 #: The object to move and the container are in every scene, beside the distractors.
 TASK_ITEM_COUNT = 2
@@ -436,7 +436,103 @@ def item_left_table(client: int, items: dict[Item, int]) -> str | None:
     return None
 
 
-class PutInEnv(gym.Env):
+def check_fits(n_distractors: int, grid_pitch_m_: float) -> None:
+    """Refuse, before any scene is built, a distractor count whose scene might not fit on the table.
+
+    Fitting is proved, not hoped for: the grid of :func:`grid_slots_m` (slots ``grid_pitch_m_`` apart)
+    holds that many of the largest items.
+    """
+    capacity = len(grid_slots_m(grid_pitch_m_))
+    if TASK_ITEM_COUNT + n_distractors > capacity:
+        raise ValueError(
+            f"scenes of {TASK_ITEM_COUNT + n_distractors} items ({n_distractors} distractors) might not fit: the "
+            f"placement zone surely holds {capacity} of the largest items, the object and container included; "
+            f"valid: 0 to {capacity - TASK_ITEM_COUNT} distractors"
+        )
+
+
+class SceneQueries:
+    """What the oracle, the checks and the notebooks read of the current scene: its ground truth.
+
+    Apart from :class:`PutInEnv` so that the environment's class reads as the Gymnasium API and the
+    scene it builds; these only look. They read what :class:`PutInEnv` keeps: its physics client
+    (``_client``), the robot and its tip link, the items' bodies, the held body, the episode's
+    instruction and sentence, its action count and layout restarts, and the asset library.
+    """
+
+    @property
+    def instruction(self) -> Instruction:
+        """The current episode's parsed instruction."""
+        if self._instruction is None:
+            raise RuntimeError("call reset() first")
+        return self._instruction
+
+    @property
+    def sentence(self) -> str:
+        """The current episode's instruction in the words it was given (what a policy reads)."""
+        return self._sentence
+
+    def item_pose(self, item: Item) -> tuple[np.ndarray, np.ndarray]:
+        """World position and (x, y, z, w) orientation of an item's base."""
+        pos, quat = p.getBasePositionAndOrientation(self._items[tuple(item)], physicsClientId=self._client)
+        return np.array(pos), np.array(quat)
+
+    def shape_info(self, item: Item) -> ShapeInfo:
+        """Geometry facts of an item's shape (footprint, height, grasp point…)."""
+        return self.assets.shapes[item[1]]
+
+    @property
+    def items(self) -> tuple[Item, ...]:
+        """The items in the scene: the object, the container, then the distractors."""
+        return tuple(self._items)
+
+    @property
+    def layout_restarts(self) -> int:
+        """Restarts the last reset's layout needed: 0 when the first attempt fit (nearly every seed),
+        ``LAYOUT_RESTART_BUDGET + 1`` when it fell back to the grid."""
+        return self._layout_restarts
+
+    @property
+    def actions_taken(self) -> int:
+        """Actions stepped since the last reset."""
+        return self._action_count
+
+    @property
+    def holding(self) -> Item | None:
+        """The item the suction cup holds, if any."""
+        for item, body in self._items.items():
+            if body == self._held:
+                return item
+        return None
+
+    def is_success(self) -> bool:
+        """``f_eval``: the named object rests released inside the named container."""
+        pick, place = self.instruction.pick, self.instruction.place
+        if self.holding == pick:
+            return False
+        obj_pos, _ = self.item_pose(pick)
+        box_pos, box_quat = self.item_pose(place)
+        return placed_inside(obj_pos, box_pos, box_quat, self.shape_info(place))
+
+    def grasp_point(self, item: Item) -> np.ndarray:
+        """World point on the item's top face where suction finds material."""
+        pos, quat = self.item_pose(item)
+        info = self.shape_info(item)
+        rot = np.array(p.getMatrixFromQuaternion(quat)).reshape(3, 3)
+        return pos + geometry.matmul(rot, np.array([*info.grasp_offset_m, info.height_m]))
+
+    def drop_point(self, container: Item, held: Item, clearance_m: float = 0.02) -> np.ndarray:
+        """Where the tip releases ``held`` so it falls ``clearance_m`` onto the container's floor."""
+        pos, _ = self.item_pose(container)
+        return pos + np.array([0.0, 0.0, self.shape_info(container).floor_m + self.shape_info(held).height_m + clearance_m])
+
+    def tip_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """World position and orientation of the suction tip."""
+        state = p.getLinkState(self._robot, self._tip_link, physicsClientId=self._client)
+        return np.array(state[4]), np.array(state[5])
+
+
+class PutInEnv(SceneQueries, gym.Env):
     """The "put the {color} {object} into the {color} {container}" task.
 
     Observation (``Dict``): ``rgb_top``, ``rgb_front`` (uint8 H×W×3),
@@ -450,6 +546,9 @@ class PutInEnv(gym.Env):
     ("template", "seen", "held-out") and ``split`` (which object × container pairs, see
     :data:`labkit.tasks.SPLITS`), or all four as one ``task`` (:class:`labkit.tasks.Task`, not both);
     ``env.task`` is the Task they make. ``info["instruction"]`` is the sentence as said.
+
+    The ground truth the oracle reads (poses, what the cup holds, ``f_eval``) is
+    :class:`SceneQueries`'; the physics pieces are this module's functions.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
@@ -479,7 +578,7 @@ class PutInEnv(gym.Env):
         self.render_mode = render_mode
         self.assets: AssetLibrary = asset_library()
         self._grid_pitch_m = grid_pitch_m(max(self.assets.shapes[shape].radius_m for _, shape in catalog.ITEMS))
-        self._check_fits(self.task.distractor_range[1])
+        check_fits(self.task.distractor_range[1], self._grid_pitch_m)
         self._layout_restarts = 0
 
         self.observation_space, self.action_space = env_spaces(self.image_size)
@@ -572,79 +671,6 @@ class PutInEnv(gym.Env):
             self._client = None
         super().close()
 
-    # ----------------------------------------------------------------- ground truth
-
-    @property
-    def instruction(self) -> Instruction:
-        """The current episode's parsed instruction."""
-        if self._instruction is None:
-            raise RuntimeError("call reset() first")
-        return self._instruction
-
-    @property
-    def sentence(self) -> str:
-        """The current episode's instruction in the words it was given (what a policy reads)."""
-        return self._sentence
-
-    def item_pose(self, item: Item) -> tuple[np.ndarray, np.ndarray]:
-        """World position and (x, y, z, w) orientation of an item's base."""
-        pos, quat = p.getBasePositionAndOrientation(self._items[tuple(item)], physicsClientId=self._client)
-        return np.array(pos), np.array(quat)
-
-    def shape_info(self, item: Item) -> ShapeInfo:
-        """Geometry facts of an item's shape (footprint, height, grasp point…)."""
-        return self.assets.shapes[item[1]]
-
-    @property
-    def items(self) -> tuple[Item, ...]:
-        """The items in the scene: the object, the container, then the distractors."""
-        return tuple(self._items)
-
-    @property
-    def layout_restarts(self) -> int:
-        """Restarts the last reset's layout needed: 0 when the first attempt fit (nearly every seed),
-        ``LAYOUT_RESTART_BUDGET + 1`` when it fell back to the grid."""
-        return self._layout_restarts
-
-    @property
-    def actions_taken(self) -> int:
-        """Actions stepped since the last reset."""
-        return self._action_count
-
-    @property
-    def holding(self) -> Item | None:
-        """The item the suction cup holds, if any."""
-        for item, body in self._items.items():
-            if body == self._held:
-                return item
-        return None
-
-    def is_success(self) -> bool:
-        """``f_eval``: the named object rests released inside the named container."""
-        pick, place = self.instruction.pick, self.instruction.place
-        if self.holding == pick:
-            return False
-        obj_pos, _ = self.item_pose(pick)
-        box_pos, box_quat = self.item_pose(place)
-        return placed_inside(obj_pos, box_pos, box_quat, self.shape_info(place))
-
-    def grasp_point(self, item: Item) -> np.ndarray:
-        """World point on the item's top face where suction finds material."""
-        pos, quat = self.item_pose(item)
-        info = self.shape_info(item)
-        rot = np.array(p.getMatrixFromQuaternion(quat)).reshape(3, 3)
-        return pos + geometry.matmul(rot, np.array([*info.grasp_offset_m, info.height_m]))
-
-    def drop_point(self, container: Item, held: Item, clearance_m: float = 0.02) -> np.ndarray:
-        """Where the tip releases ``held`` so it falls ``clearance_m`` onto the container's floor."""
-        pos, _ = self.item_pose(container)
-        return pos + np.array([0.0, 0.0, self.shape_info(container).floor_m + self.shape_info(held).height_m + clearance_m])
-
-    def tip_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        """World position and orientation of the suction tip."""
-        state = p.getLinkState(self._robot, self._tip_link, physicsClientId=self._client)
-        return np.array(state[4]), np.array(state[5])
-
     # ----------------------------------------------------------------- scene
 
     def _choose_task(self, options: dict[str, Any]) -> tuple[Instruction, list[Item]]:
@@ -660,25 +686,12 @@ class PutInEnv(gym.Env):
         distractors = [parse_item(name) for name in options["distractors"]]
         if len(distractors) > MAX_DISTRACTORS:
             raise ValueError(f"at most {MAX_DISTRACTORS} distractors fit on the table, got {len(distractors)}")
-        self._check_fits(len(distractors))
+        check_fits(len(distractors), self._grid_pitch_m)
         for item in distractors:
             if item in taken:
                 raise ValueError(f"{' '.join(item)!r} is named twice: each item appears at most once in a scene")
             taken.append(item)
         return instruction, distractors
-
-    def _check_fits(self, n_distractors: int) -> None:
-        """Refuse, before any scene is built, a distractor count whose scene might not fit on the table.
-
-        Fitting is proved, not hoped for: the grid of :func:`grid_slots_m` holds that many of the largest items.
-        """
-        capacity = len(grid_slots_m(self._grid_pitch_m))
-        if TASK_ITEM_COUNT + n_distractors > capacity:
-            raise ValueError(
-                f"scenes of {TASK_ITEM_COUNT + n_distractors} items ({n_distractors} distractors) might not fit: the "
-                f"placement zone surely holds {capacity} of the largest items, the object and container included; "
-                f"valid: 0 to {capacity - TASK_ITEM_COUNT} distractors"
-            )
 
     def _sample_layout(self, items: list[Item]) -> list[Placement]:
         radii_m = [self.assets.shapes[shape].radius_m for _, shape in items]
