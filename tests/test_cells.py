@@ -144,6 +144,8 @@ def test_a_lenient_read_never_raises_and_hides_what_follows_a_begin() -> None:
     stray = f"a\n{END_HIDDEN}\nb"
     assert replace_hidden_tests(stray, "# hidden") == "a\nb"
     assert hidden_pieces(stray) == [(False, "a"), (False, "b")]
+    mixed = f"{BEGIN_SOLUTION}\nx\n{END_HIDDEN}\n{END_SOLUTION}"  # another kind's END inside a region: a line of it
+    assert [(r.kind, r.lines) for r in regions(mixed, strict=False)] == [(cells.SOLUTION, ("x", END_HIDDEN))]
 
 
 # --------------------------------------------------------------------------- grade cells

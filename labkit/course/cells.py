@@ -18,8 +18,9 @@ The grammar. A marker is a line whose text, stripped of surrounding blanks, is e
 Regions do not nest, each one is closed, and an END closes a BEGIN of its own kind; an instructor
 cell that breaks a rule is refused (:class:`MarkerError`, naming the line). Cells that arrive from
 elsewhere (a submission, nbgrader's autograded copy) are read leniently (``strict=False``): a
-BEGIN opens a region even inside another, an unclosed region runs to the end of the cell, a stray
-END closes nothing; so what follows a BEGIN of hidden tests is hidden, whatever else the cell holds.
+BEGIN opens a region even inside another, an unclosed region runs to the end of the cell, an END
+outside any region is dropped (and one of another kind inside a region is one of its lines); so
+what follows a BEGIN of hidden tests is hidden, whatever else the cell holds.
 
 What a code cell is for follows from what it holds (:func:`cell_parts`): an **answer** has a solution
 region (inside ``def my_...``), a **check** calls ``checks.check_...(my_...)`` (tagged
@@ -190,15 +191,16 @@ def regions(source: str, kinds: tuple[str, ...] = (SOLUTION, HIDDEN), strict: bo
                                   " (regions cannot be nested)")
             close()
             kind, begin, begin_number, lines = begins[marker], line, number, []
-        elif marker in ends:
-            if ends[marker] != kind:
-                if strict:
-                    raise MarkerError(f"line {number}: {marker!r} without a matching BEGIN marker")
-                close()
-                kind, begin, lines = ends[marker], "", []  # a stray END: an empty region, closed at once
+        elif marker in ends and ends[marker] == kind:
             close(line)
             kind, begin, lines = CODE, "", []
-        else:
+        elif marker in ends and strict:
+            raise MarkerError(f"line {number}: {marker!r} without a matching BEGIN marker")
+        elif marker in ends and kind == CODE:  # lenient, a stray END: an empty region of its own, kept apart
+            close()
+            found.append(Region(ends[marker], (), "", line))
+            lines = []
+        else:  # code, or (lenient) another kind's END inside an open region: one of its lines
             lines.append(line)
     if kind != CODE and strict:
         raise MarkerError(f"line {begin_number}: {_PAIRS[kind][0]!r} is never closed")
