@@ -41,8 +41,8 @@ The parts, one job each: :mod:`labkit.course.bundle` (the zip and its manifest),
 :mod:`labkit.course.submission` (a submission's files and answers), :mod:`labkit.course.runner`
 (cells run in a kernel, each an outcome), :mod:`labkit.course.results` (outcomes to Gradescope's
 results JSON). This module grades with them: which answer an incident is blamed on, the rerun
-without it, a notebook and a submission graded, the guard; and the command lines. Their public
-names are importable from here.
+without it, a notebook and a submission graded, the guard; and the command lines. The names this
+module had before the split (:data:`__all__`) are importable from here still.
 """
 
 from __future__ import annotations
