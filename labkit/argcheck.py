@@ -17,6 +17,7 @@ writable, before any work starts, and nothing is created until the work writes i
 from __future__ import annotations
 
 import argparse
+import math
 import numbers
 import os
 import re
@@ -93,6 +94,20 @@ def non_negative_int(value: object, name: str = "value") -> int:
 def seed_int(value: object, name: str = "seed") -> int:
     """``value`` as an int if it is a seed: a whole number from 0 to :data:`MAX_SEED`."""
     return int_in_range(value, name, 0, MAX_SEED)
+
+
+def number_in_interval(value: object, name: str, low: float = 0.0, high: float = 1.0, open_low: bool = False,
+                       open_high: bool = False) -> float:
+    """``value`` as a float in the interval from ``low`` to ``high`` (each end open or closed), or a
+    :class:`SettingError` saying what is valid (a bool, NaN or infinity is no number here)."""
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(float(value))
+    if ok:
+        v = float(value)
+        ok = (v > low if open_low else v >= low) and (v < high if open_high else v <= high)
+    if not ok:
+        interval = f"{'(' if open_low else '['}{low:g}, {high:g}{')' if open_high else ']'}"
+        raise SettingError(f"{name} must be a number in {interval}, got {shown(value)}")
+    return float(value)
 
 
 def existing_folder(path: str | os.PathLike, name: str = "folder") -> Path:

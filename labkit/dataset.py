@@ -1,5 +1,6 @@
 """The torch Dataset of a demonstration folder: :class:`DemoDataset`, every transition in memory,
 and :func:`collect_demos`, which collects a folder (:func:`labkit.demos.collect`) and loads it.
+:meth:`DemoDataset.aggregate` adds rollouts labelled by an expert (DAgger's data, :mod:`labkit.dagger`).
 
 Apart from :mod:`labkit.demos` (collection) because it needs torch, which a collection worker
 must not load. It reads only what :func:`labkit.demofolder.read_folder` has checked: a typed
@@ -11,6 +12,9 @@ how to re-collect it).
 from __future__ import annotations
 
 import copy
+import hashlib
+import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +22,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from labkit.argcheck import SettingError, int_in_range, positive_int
 from labkit.demofolder import check_complete, check_identity, read_folder
 from labkit.demos import CollectionSummary, collect
 from labkit.rollouts import (
@@ -26,6 +31,7 @@ from labkit.rollouts import (
     EPISODE_ARRAYS,
     OBS_KEYS,
     OBSERVATIONS_PER_EPISODE,
+    Rollout,
     load_episode,
 )
 from labkit.tasks import Task
@@ -34,6 +40,9 @@ __all__ = ["DemoDataset", "collect_demos"]
 
 #: Observations shrunk at a time by :meth:`DemoDataset.shrunk` (bounds its temporary memory).
 SHRINK_CHUNK = 500
+#: Where an aggregated dataset's tag sits in ``meta["settings"]`` (a training run resumes only on the
+#: same data). The name is DAgger's, the only caller, and stays so that existing runs keep resuming.
+TAG_SETTING = "dagger_data"
 
 
 class DemoDataset(Dataset):
@@ -52,10 +61,15 @@ class DemoDataset(Dataset):
 
     Every observation is stored **once** (``self.obs``, uint8); frame stacking is a table of
     frame ids (``self.frame_index``, one row per transition), so ``frames=4`` costs the index
-    table, not four copies of the images.
+    table, not four copies of the images. Episodes may differ in length
+    (:meth:`aggregate`): ``transition_episode`` and ``transition_step`` say where each
+    transition comes from. ``repeat``: each transition is seen that many times per epoch
+    (``len`` is ``labels * repeat``), so that a small dataset trains as long as a large one.
     """
 
     summary: CollectionSummary | None = None
+    #: What identifies aggregated data (:meth:`aggregate`); None for a demonstration folder.
+    tag: dict[str, Any] | None = None
 
     def __init__(self, path: str | Path, frames: int = 1) -> None:
         if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:
@@ -89,30 +103,40 @@ class DemoDataset(Dataset):
                     array[e * rows:(e + 1) * rows] = arrays[name]
             self.instructions.append(str(arrays["instruction"]))
             self.attempts[e], self.seeds[e] = arrays["attempt"], arrays["seed"]
-        self.episodes = n_ep
-        self.frame_index = self._frame_index(n_ep, self.frames)
         self._shrunk: dict[tuple[int, int], dict[str, np.ndarray]] = {}
+        self._set_episodes([ACTIONS_PER_EPISODE] * n_ep, [OBSERVATIONS_PER_EPISODE] * n_ep, repeat=1)
 
-    @staticmethod
-    def _frame_index(n_episodes: int, frames: int) -> np.ndarray:
-        """Row i: the ids in ``self.obs`` of the frames stacked for transition i, oldest first."""
-        step = np.arange(ACTIONS_PER_EPISODE)[:, None] + np.arange(-frames + 1, 1)[None, :]  # (4, frames)
-        within = np.clip(step, 0, None)  # the first frame repeated before the episode starts
-        base = np.arange(n_episodes)[:, None, None] * OBSERVATIONS_PER_EPISODE
-        return (base + within[None]).reshape(-1, frames).astype(np.int64)
+    def _set_episodes(self, steps: Sequence[int], observations: Sequence[int], repeat: int) -> None:
+        """The transition tables of episodes of ``steps`` transitions, each stored as ``observations`` frames."""
+        bases = np.concatenate([[0], np.cumsum(observations)[:-1]]).astype(np.int64)
+        self.episodes = len(steps)
+        self.labels = int(sum(steps))
+        self.repeat = repeat
+        self._steps, self._observations = list(steps), list(observations)
+        self.transition_episode = np.repeat(np.arange(len(steps)), steps).astype(np.int64)
+        self.transition_step = np.concatenate([np.arange(n) for n in steps] or [[]]).astype(np.int64)
+        self._obs_base = bases[self.transition_episode]
+        self._episode_base = bases
+        self.frame_index = self._index(self.frames)
+
+    def _index(self, frames: int) -> np.ndarray:
+        """Row i: the ids in ``self.obs`` of the frames stacked for transition i, oldest first (the
+        episode's first frame repeated before it starts, paper §3.3.2)."""
+        within = np.clip(self.transition_step[:, None] + np.arange(-frames + 1, 1)[None, :], 0, None)
+        return (self._obs_base[:, None] + within).astype(np.int64)
 
     def __len__(self) -> int:
-        return self.episodes * ACTIONS_PER_EPISODE
+        return self.labels * self.repeat
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         if not -len(self) <= index < len(self):
             raise IndexError(f"transition {index} out of range for {len(self)} transitions")
-        index = int(index) % len(self)
-        episode, step = divmod(index, ACTIONS_PER_EPISODE)
-        item: dict[str, Any] = {key: value[0] for key, value in self.batch(np.array([index])).items()}
+        row = int(index) % self.labels
+        item: dict[str, Any] = {key: value[0] for key, value in self.batch(np.array([row])).items()}
         item["release"] = item["release"].reshape(1)
+        episode = int(self.transition_episode[row])
         item["instruction"] = self.instructions[episode]
-        item["step"] = torch.tensor(step, dtype=torch.int64)
+        item["step"] = torch.tensor(int(self.transition_step[row]), dtype=torch.int64)
         item["attempt"] = torch.tensor(int(self.attempts[episode]), dtype=torch.int64)
         return item
 
@@ -136,12 +160,12 @@ class DemoDataset(Dataset):
         return batch
 
     def _rows(self, index: np.ndarray) -> np.ndarray:
-        """The transitions ``index`` names, as int64 rows of the arrays (a subclass may map them)."""
-        return np.asarray(index, dtype=np.int64)
+        """The transitions ``index`` names, as int64 rows of the arrays: an index past ``labels`` is a repeat."""
+        return np.asarray(index, dtype=np.int64) % self.labels
 
     def _episodes_of(self, rows: np.ndarray) -> np.ndarray:
-        """The episode of each transition row: four rows per episode here."""
-        return rows // ACTIONS_PER_EPISODE
+        """The episode of each transition row."""
+        return self.transition_episode[rows]
 
     def shrunk(self, image_size: tuple[int, int]) -> dict[str, np.ndarray]:
         """Every observation shrunk to ``image_size`` as a policy shrinks it (computed once, then kept).
@@ -175,7 +199,7 @@ class DemoDataset(Dataset):
             raise ValueError(f"frames (observations stacked per item) must be a positive integer, got {frames!r}")
         other = copy.copy(self)
         other.frames = int(frames)
-        other.frame_index = self._frame_index(self.episodes, other.frames)
+        other.frame_index = self._index(other.frames)
         return other
 
     @property
@@ -184,24 +208,90 @@ class DemoDataset(Dataset):
         return sum(a.nbytes for a in self.obs.values()) + sum(a.nbytes for a in self.actions.values())
 
     def episode(self, e: int) -> tuple[list[dict[str, np.ndarray]], list[dict[str, np.ndarray]]]:
-        """Episode ``e`` as ``(observations, actions)`` (views, not copies), e.g. for a film strip."""
+        """Episode ``e`` as ``(observations, actions)`` (views, not copies), e.g. for a film strip.
+
+        A demonstration's five observations and four actions; an aggregated rollout's labelled states and their labels.
+        """
         if not 0 <= e < self.episodes:
             raise IndexError(f"episode {e} out of range for {self.episodes} episodes")
-        o, a = e * OBSERVATIONS_PER_EPISODE, e * ACTIONS_PER_EPISODE
-        observations = [{k: v[o + t] for k, v in self.obs.items()} for t in range(OBSERVATIONS_PER_EPISODE)]
-        actions = [{"pos": self.actions["action_pos"][a + t], "rot": self.actions["action_rot"][a + t],
-                    "release": self.actions["action_release"][a + t]} for t in range(ACTIONS_PER_EPISODE)]
+        o = int(self._episode_base[e])
+        rows = np.flatnonzero(self.transition_episode == e)
+        observations = [{k: v[o + t] for k, v in self.obs.items()} for t in range(self._observations[e])]
+        actions = [{"pos": self.actions["action_pos"][i], "rot": self.actions["action_rot"][i],
+                    "release": self.actions["action_release"][i]} for i in rows]
         return observations, actions
 
     def actions_by_step(self) -> dict[str, np.ndarray]:
-        """The oracle's actions as (episodes, 4, …) arrays: ``pos``, ``rot``, ``release``."""
+        """The oracle's actions as (episodes, 4, …) arrays: ``pos``, ``rot``, ``release``.
+
+        Only for demonstrations: an aggregated dataset's episodes differ in length (read them with :meth:`episode`).
+        """
+        if any(n != ACTIONS_PER_EPISODE for n in self._steps):
+            raise ValueError("an aggregated dataset's episodes have different lengths; read them with episode(e)")
         shape = (self.episodes, ACTIONS_PER_EPISODE)
         return {"pos": self.actions["action_pos"].reshape(*shape, 3),
                 "rot": self.actions["action_rot"].reshape(*shape, 4),
                 "release": self.actions["action_release"].reshape(shape)}
 
+    def aggregate(self, n_demos: int, rollouts: Sequence[Rollout] = (), frames: int | None = None, repeat: int = 1,
+                  tag: dict[str, Any] | None = None) -> "DemoDataset":
+        """This dataset's first ``n_demos`` demonstrations and the labelled states of ``rollouts``, as one dataset.
+
+        Each rollout (recorded with an expert, :func:`labkit.rollouts.rollout`) adds its labelled
+        states, each with the expert's label, and its frames: frame stacking reads the earlier
+        observations of the same episode, as for a demonstration. ``repeat``: passes over the
+        transitions per epoch. ``tag``: what identifies the data, kept with the counts and a digest of
+        the labels in ``meta["settings"]["dagger_data"]`` (:data:`TAG_SETTING`), so that a training
+        run resumes only on the same data. The arrays are copied once; this dataset is unchanged.
+        """
+        n_demos = int_in_range(n_demos, "n_demos", 0, self.episodes)
+        frames = positive_int(self.frames if frames is None else frames, "frames (observations stacked per item)")
+        repeat = positive_int(repeat, "repeat (passes over the data per epoch)")
+        rollouts = list(rollouts)
+        for k, r in enumerate(rollouts):
+            if not isinstance(r, Rollout) or r.labels is None:
+                raise TypeError(f"rollout {k} is {'a Rollout without expert labels' if isinstance(r, Rollout) else 'a ' + type(r).__name__}: "
+                                "aggregate rollouts recorded with an expert (rollout(..., expert=labkit.expert.label))")
+            if r.labelled < 1:
+                raise SettingError(f"rollout {k} (seed {r.seed}) has no labelled state to add")
+            size = tuple(r.observations[0]["rgb_top"].shape[:2])
+            if size != tuple(self.image_size):
+                raise SettingError(f"rollout {k} was rendered at {size[0]}x{size[1]}, the demonstrations at "
+                                   f"{self.image_size[0]}x{self.image_size[1]}: roll it out at the demonstrations' size")
+        if n_demos == 0 and not rollouts:
+            raise SettingError("an aggregated dataset needs at least one demonstration or learner episode")
+        other = copy.copy(self)
+        other.frames, other.summary, other._shrunk = frames, None, {}
+        other.obs = {key: np.concatenate([self.obs[key][:n_demos * OBSERVATIONS_PER_EPISODE]]
+                                         + [np.stack([o[key] for o in r.observations[:r.labelled]]) for r in rollouts])
+                     for key in OBS_KEYS}
+        labels = {"action_pos": ([a["pos"] for r in rollouts for a in r.labels], np.float32, (-1, 3)),
+                  "action_rot": ([a["rot"] for r in rollouts for a in r.labels], np.float32, (-1, 4)),
+                  "action_release": ([int(a["release"]) for r in rollouts for a in r.labels], np.uint8, (-1,))}
+        other.actions = {key: np.concatenate([self.actions[key][:n_demos * ACTIONS_PER_EPISODE],
+                                              np.array(values, dtype).reshape(shape)])
+                         for key, (values, dtype, shape) in labels.items()}
+        other.instructions = list(self.instructions[:n_demos]) + [r.instruction for r in rollouts]
+        other.seeds = np.array([*self.seeds[:n_demos], *(r.seed for r in rollouts)], np.int64)
+        other.attempts = np.array([*self.attempts[:n_demos], *([-1] * len(rollouts))], np.int64)
+        counts = [r.labelled for r in rollouts]
+        other._set_episodes([ACTIONS_PER_EPISODE] * n_demos + counts, [OBSERVATIONS_PER_EPISODE] * n_demos + counts,
+                            repeat)
+        other.n_demos, other.learner_episodes = n_demos, len(rollouts)
+        digest = hashlib.sha256()
+        for array in (other.seeds, other.actions["action_pos"], other.actions["action_rot"],
+                      other.actions["action_release"], other.transition_episode):
+            digest.update(np.ascontiguousarray(array).tobytes())
+        other.tag = {**(tag or {}), "demos": n_demos, "learner_episodes": len(rollouts), "labels": other.labels,
+                     "repeat": repeat, "digest": digest.hexdigest()[:16]}
+        other.meta = json.loads(json.dumps({**self.meta, "settings": {**self.meta["settings"], TAG_SETTING: other.tag}}))
+        return other
+
     def __repr__(self) -> str:
         h, w = self.image_size
+        if self.tag is not None:
+            return (f"DemoDataset(frames={self.frames}): {self.n_demos} demonstrations and {self.learner_episodes} "
+                    f"learner episodes, {self.labels} expert labels (x{self.repeat} per epoch), {h}x{w} images")
         return (f"DemoDataset({str(self.path)!r}, frames={self.frames}): {self.episodes} episodes, "
                 f"{len(self)} transitions, {h}x{w} images, {self.nbytes / 2**20:.1f} MiB")
 

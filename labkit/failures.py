@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 import re
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -21,8 +21,10 @@ import numpy as np
 from labkit.atomic import UnreadableFileError, read_json, write_text
 from labkit.catalog import parse_instruction
 from labkit.env import PutInEnv
+from labkit.expert import GRASP_ACTION
 from labkit.oracle import HOLDS_OBJECT_BEFORE, follows_plan, waypoint
 from labkit.rollouts import Rollout
+from labkit.stats import success_interval
 from labkit.tasks import Task, looks_like, resolve_task
 
 #: Failed test rollouts kept per row for Figure 4-style pictures.
@@ -288,3 +290,30 @@ def wrong_move_cause(move: dict[str, Any] | None) -> str:
         raise ValueError(f"this move lacks {sorted(missing)}; wrong_move_cause reads a move of first_wrong_move")
     items = {name: (item["centre_xy_m"], item["radius_m"]) for name, item in move["items"].items()}
     return move_cause(move["went_xy_m"], move["target_xy_m"], move["for"], items, move["midpoint_mm"])
+
+
+# --------------------------------------------------------------------------- recovery after a missed grip
+
+
+def first_grasp_missed(rollout: Rollout) -> bool:
+    """Whether the cup did not hold the named object after the plan's grasp (action :data:`GRASP_ACTION`).
+
+    An episode that ended before that action counts as missed: it never held the object.
+    """
+    pick = " ".join(parse_instruction(rollout.instruction).pick)
+    after = GRASP_ACTION + 1  # infos[0] is the reset's
+    return len(rollout.infos) <= after or rollout.infos[after].get("holding") != pick
+
+
+def recovery(rollouts: Sequence[Rollout]) -> dict[str, Any]:
+    """Of the rollouts whose first grasp missed (:func:`first_grasp_missed`), how many still succeeded.
+
+    ``{"missed", "recovered", "rate" (None when none missed), "interval" (Wilson 95 %, or None),
+    "recovered_seeds"}``: the seeds of the recoveries, to roll one out again and watch it.
+    """
+    missed = [r for r in rollouts if first_grasp_missed(r)]
+    recovered = [int(r.seed) for r in missed if r.success]
+    return {"missed": len(missed), "recovered": len(recovered),
+            "rate": len(recovered) / len(missed) if missed else None,
+            "interval": list(success_interval(len(recovered), len(missed))) if missed else None,
+            "recovered_seeds": recovered}

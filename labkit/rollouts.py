@@ -3,7 +3,7 @@
 The layer under the oracle (:mod:`labkit.oracle`), the demonstrations (:mod:`labkit.episodes`,
 :mod:`labkit.demos`) and a policy's evaluation (:mod:`labkit.evaluation`): each of them rolls
 episodes out with :func:`rollout` and writes them in the same ``.npz`` layout. It imports only the
-simulator (:mod:`labkit.env`) and :mod:`labkit.atomic`, never torch and never the modules above
+simulator (:mod:`labkit.env`), :mod:`labkit.atomic` and :mod:`labkit.argcheck`, never torch and never the modules above
 it, so that a collection worker stays light and no import goes round in a circle.
 
 The format, described for people in ``data/README.md``: a zip of ``.npy`` arrays named as in
@@ -11,8 +11,10 @@ The format, described for people in ``data/README.md``: a zip of ``.npy`` arrays
 (:func:`write_npz_atomic`). A demonstration is an oracle episode of exactly
 :data:`ACTIONS_PER_EPISODE` actions, with its ``attempt`` index (:func:`episode_arrays`). A saved
 :class:`Rollout` holds the same arrays for any number of actions, and instead of ``attempt`` how it
-ended: :data:`ROLLOUT_ARRAYS`. :meth:`Rollout.load` reads both, and the files that labkit 0.6.0
-and earlier wrote with ``Rollout.save`` (:data:`LEGACY_HEADER`).
+ended: :data:`ROLLOUT_ARRAYS`. A rollout recorded with an expert (DAgger's learner episodes,
+:mod:`labkit.dagger`) also holds the expert's labels: :data:`LABEL_ARRAYS`. :meth:`Rollout.load`
+reads them all, and the files that labkit 0.6.0 and earlier wrote with ``Rollout.save``
+(:data:`LEGACY_HEADER`) and labkit 0.7's ``LearnerEpisode.save`` (:data:`LEARNER_EPISODE_ARRAYS`).
 """
 
 from __future__ import annotations
@@ -20,12 +22,14 @@ from __future__ import annotations
 import io
 import json
 import zipfile
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
+from labkit.argcheck import SettingError, number_in_interval, shown
 from labkit.atomic import atomic_write
 from labkit.env import PutInEnv
 
@@ -64,6 +68,21 @@ ROLLOUT_ARRAYS: dict[str, tuple[str, tuple[Any, ...]]] = {
     "failure": ("str", ()),  # why it failed; "" when it did not
     "infos": ("str", ()),  # JSON: the env's info dicts, one per observation
 }
+#: What a rollout recorded with an expert holds besides: the expert's label and move in each of its first
+#: L states (L <= T: a caller may count only the first labels), who acted at each of the T actions, and
+#: beta, the chance per action that the expert acted.
+LABEL_ARRAYS: dict[str, tuple[str, tuple[Any, ...]]] = {
+    "label_pos": ("float32", ("L", 3)),
+    "label_rot": ("float32", ("L", 4)),
+    "label_release": ("uint8", ("L",)),
+    "expert_move": ("int64", ("L",)),
+    "expert_acted": ("bool", ("T",)),
+    "beta": ("float64", ()),
+}
+#: What labkit 0.7's ``LearnerEpisode.save`` wrote besides (still read: ``labelled`` cuts the labels, the rest is ignored).
+LEARNER_EPISODE_ARRAYS = ("labelled", "round", "action_budget", "seconds")
+#: A move a file does not record (labkit 0.7 learner episodes written before the moves were kept).
+MOVE_NOT_RECORDED = -1
 OBS_KEYS = ("rgb_top", "rgb_front", "seg_top", "seg_front", "ee_state")
 ACTION_KEYS = ("action_pos", "action_rot", "action_release")
 #: The one array of the files ``Rollout.save`` wrote up to labkit 0.6.0 (observations ``obs_<key>``,
@@ -149,6 +168,25 @@ class Rollout:
     success: bool
     failure: str | None = None
     infos: list[dict[str, Any]] = field(default_factory=list)
+    #: Recorded with an expert (:func:`rollout`'s ``expert``), else None: ``labels[t]`` and ``moves[t]``, the
+    #: expert's action and move in the state of ``observations[t]`` (for the first ``len(labels)`` states);
+    #: ``expert_acted[t]``, whether the expert's action was executed at action t instead of the policy's;
+    #: ``beta``, the chance per action that it was.
+    labels: list[dict[str, Any]] | None = None
+    moves: list[int] | None = None
+    expert_acted: list[bool] | None = None
+    beta: float | None = None
+
+    @property
+    def labelled(self) -> int:
+        """How many of its states carry an expert label (0 without an expert)."""
+        return 0 if self.labels is None else len(self.labels)
+
+    def first_labels(self, count: int) -> "Rollout":
+        """The same rollout counting only its first ``count`` labels (a round's quota may end inside an episode)."""
+        if self.labels is None or not 0 <= count <= len(self.labels):
+            raise ValueError(f"a rollout with {self.labelled} labels keeps 0 to {self.labelled} of them, not {shown(count)}")
+        return dataclasses.replace(self, labels=self.labels[:count], moves=self.moves[:count])
 
     def save(self, path: str | Path) -> Path:
         """Write the rollout as one episode file (atomic): :data:`EPISODE_ARRAYS` and :data:`ROLLOUT_ARRAYS`."""
@@ -168,8 +206,25 @@ class Rollout:
         arrays["success"] = np.array(bool(self.success))
         arrays["failure"] = np.array(self.failure or "")
         arrays["infos"] = np.array(json.dumps(self.infos))
+        if self.labels is not None:
+            arrays.update(self._label_arrays())
         write_npz_atomic(path, arrays)
         return path
+
+    def _label_arrays(self) -> dict[str, np.ndarray]:
+        """:data:`LABEL_ARRAYS` of a rollout recorded with an expert, checked against its actions."""
+        steps = len(self.actions)
+        if len(self.moves or ()) != len(self.labels) or len(self.labels) > steps or len(self.expert_acted or ()) != steps \
+                or self.beta is None:
+            raise ValueError(f"a rollout recorded with an expert has one move per label, at most one label per action, "
+                             f"one expert_acted flag per action and its beta: {steps} actions, {len(self.labels)} "
+                             f"labels, {len(self.moves or ())} moves, {len(self.expert_acted or ())} flags, beta {self.beta}")
+        return {"label_pos": _stack([a["pos"] for a in self.labels], np.float32, 3),
+                "label_rot": _stack([a["rot"] for a in self.labels], np.float32, 4),
+                "label_release": np.array([int(a["release"]) for a in self.labels], np.uint8),
+                "expert_move": np.array(self.moves, np.int64).reshape(-1),
+                "expert_acted": np.array(self.expert_acted, bool).reshape(-1),
+                "beta": np.array(self.beta, np.float64)}
 
     @classmethod
     def load(cls, path: str | Path) -> "Rollout":
@@ -195,8 +250,22 @@ class Rollout:
                    zip(arrays["action_pos"], arrays["action_rot"], arrays["action_release"])]
         if "success" not in arrays:  # a demonstration: only the oracle's successes are kept
             return cls(str(arrays["instruction"]), int(arrays["seed"]), observations, actions, True)
-        return cls(str(arrays["instruction"]), int(arrays["seed"]), observations, actions, bool(arrays["success"]),
-                   str(arrays["failure"]) or None, json.loads(str(arrays["infos"])))
+        rollout = cls(str(arrays["instruction"]), int(arrays["seed"]), observations, actions, bool(arrays["success"]),
+                      str(arrays["failure"]) or None, json.loads(str(arrays["infos"])))
+        return rollout._with_labels(arrays) if "label_pos" in arrays else rollout
+
+    def _with_labels(self, arrays: dict[str, np.ndarray]) -> "Rollout":
+        """This rollout with the expert's labels of a file (:data:`LABEL_ARRAYS`, or labkit 0.7's learner episode)."""
+        count = int(arrays["labelled"]) if "labelled" in arrays else len(arrays["label_pos"])
+        labels = [{"pos": p, "rot": q, "release": int(rel)} for p, q, rel in
+                  zip(arrays["label_pos"], arrays["label_rot"], arrays["label_release"])]
+        moves = ([int(m) for m in arrays["expert_move"]] if "expert_move" in arrays
+                 else [MOVE_NOT_RECORDED] * len(labels))  # a 0.7 file written before the moves were kept
+        acted = [bool(x) for x in arrays["expert_acted"]]
+        if len(moves) != len(labels) or not 0 <= count <= len(labels) <= len(self.actions) or len(acted) != len(self.actions):
+            raise ValueError("the expert's labels of this file do not match its actions")
+        return dataclasses.replace(self, labels=labels[:count], moves=moves[:count], expert_acted=acted,
+                                   beta=float(arrays["beta"]))
 
     @classmethod
     def _from_legacy(cls, arrays: dict[str, np.ndarray]) -> "Rollout":
@@ -214,20 +283,42 @@ class Rollout:
 
 
 def rollout(env: PutInEnv, act: Callable[[list[dict[str, np.ndarray]], str], dict[str, Any]], seed: int,
-            options: dict[str, Any] | None = None, max_actions: int | None = None) -> Rollout:
+            options: dict[str, Any] | None = None, max_actions: int | None = None, *,
+            expert: Callable[[PutInEnv], tuple[int, dict[str, Any]]] | None = None, beta: float = 0.0,
+            beta_seed: Any = None) -> Rollout:
     """One episode of ``act(history, instruction) -> action`` until it ends.
 
     It ends on success or failure, on the env's action budget, or after
     ``max_actions`` actions when that is given (the oracle's script has four).
+
+    With an ``expert`` (``expert(env) -> (move, action)``, e.g. :func:`labkit.expert.label`), every
+    state is labelled before its action, and with probability ``beta`` (drawn per action from
+    ``numpy.random.default_rng(beta_seed)``) the expert's action is executed instead of ``act``'s:
+    DAgger's mixture of the expert and the learner. The rollout then records ``labels``,
+    ``moves``, ``expert_acted`` and ``beta``.
     """
+    beta = number_in_interval(beta, "beta (the chance per step that the expert acts)")
+    if beta and expert is None:
+        raise SettingError(f"beta {float(beta):g} asks an expert to act: give rollout an expert (labkit.expert.label)")
+    rng = None if expert is None else np.random.default_rng(beta_seed)
     obs, info = env.reset(seed=seed, options=options)
-    observations, actions, infos = [obs], [], [info]
+    observations, actions, infos, labels, moves, acted = [obs], [], [info], [], [], []
     done = False
     while not done:
-        action = act(observations, info["instruction"])
+        if rng is None:
+            action = act(observations, info["instruction"])
+        else:
+            move, label = expert(env)
+            moves.append(int(move))
+            labels.append(label)
+            acted.append(bool(rng.random() < beta))
+            action = label if acted[-1] else act(observations, info["instruction"])
         obs, _, terminated, truncated, info = env.step(action)
         observations.append(obs)
         actions.append(action)
         infos.append(info)
         done = terminated or truncated or (max_actions is not None and len(actions) >= max_actions)
-    return Rollout(infos[0]["instruction"], seed, observations, actions, bool(info["success"]), info["failure"], infos)
+    record = Rollout(infos[0]["instruction"], seed, observations, actions, bool(info["success"]), info["failure"], infos)
+    if rng is None:
+        return record
+    return dataclasses.replace(record, labels=labels, moves=moves, expert_acted=acted, beta=float(beta))

@@ -14,8 +14,9 @@ import torch
 
 import labkit.dagger as dagger
 from labkit.argcheck import SettingError
-from labkit.dagger import (DAGGER_ACTION_BUDGET, PUT_DOWN, AggregatedDataset, DaggerSettingsError, LearnerEpisode,
-                           Scale, expert_action, expert_step, first_grasp_missed, learner_rollout, recovery)
+from labkit.course.checks.dagger import guarded_loop
+from labkit.dagger import (DAGGER_ACTION_BUDGET, PUT_DOWN, DaggerSettingsError, Settings, expert_action, expert_step,
+                           first_grasp_missed, learner_rollout, recovery)
 from labkit.dataset import DemoDataset
 from labkit.env import DEFAULT_ACTION_BUDGET, DOWN_QUAT_XYZW, PutInEnv
 from labkit.oracle import ACTIONS_PER_EPISODE, Oracle, run_episode, waypoint
@@ -28,7 +29,7 @@ from test_training import demos  # noqa: F401 - three demonstrations at 32x64
 
 TINY = Recipe("tiny", epochs=2, image_size=(16, 32), eval_every=0, batch_size=4, observation_size=(32, 64))
 #: Budget 12: BC on 3 demonstrations; DAgger on 2 (8 labels) and 2 rounds of 2 labels each.
-TINY_SCALE = Scale("tiny", budgets=(12,), rounds=2, eval_episodes=2, train_samples=48, recipe=TINY)
+TINY_SCALE = Settings("tiny", budgets=(12,), rounds=2, eval_episodes=2, train_samples=48, recipe=TINY)
 #: Keys of the results that are times or the machine, not outcomes.
 
 
@@ -176,36 +177,53 @@ def test_the_default_budget_and_the_demonstrations_are_unchanged(demos):  # noqa
 
 def test_a_learner_rollout_labels_every_visited_state(tmp_path):
     env = dagger.dagger_env(TINY_SCALE.task, (32, 64))
-    episode = learner_rollout(env, Hover(), seed=4_000_000)
-    r = episode.rollout
-    assert len(r.actions) == DAGGER_ACTION_BUDGET == len(episode.labels) == episode.labelled and not r.success
-    assert len(r.observations) == len(r.actions) + 1 and not any(episode.expert_acted)
-    assert episode.action_budget == DAGGER_ACTION_BUDGET and episode.first_grasp_missed
+    r = learner_rollout(env, Hover(), seed=4_000_000)
+    assert len(r.actions) == DAGGER_ACTION_BUDGET == len(r.labels) == r.labelled == len(r.moves) and not r.success
+    assert len(r.observations) == len(r.actions) + 1 and not any(r.expert_acted) and r.beta == 0.0
+    assert first_grasp_missed(r)
     # each label is the expert's answer in the state the learner was in
     env.reset(seed=r.seed)
-    for action, label in zip(r.actions, episode.labels):
+    for action, label in zip(r.actions, r.labels):
         replayed = expert_action(env)
         np.testing.assert_array_equal(replayed["pos"], label["pos"])
         assert replayed["release"] == label["release"]
         env.step(action)
     env.reset(seed=r.seed)
-    for action, move in zip(r.actions, episode.moves):  # and each move is the expert's step there
+    for action, move in zip(r.actions, r.moves):  # and each move is the expert's step there
         assert expert_step(env) == move
         env.step(action)
-    back = LearnerEpisode.load(episode.save(tmp_path / "e.npz"))
-    assert back.labelled == episode.labelled and back.action_budget == DAGGER_ACTION_BUDGET
-    assert back.moves == episode.moves
-    np.testing.assert_array_equal(back.rollout.observations[-1]["rgb_top"], r.observations[-1]["rgb_top"])
-    assert Rollout.load(tmp_path / "e.npz").seed == r.seed  # a saved rollout too: film strips read it
+    back = Rollout.load(r.save(tmp_path / "e.npz"))  # one file format: a saved rollout with the expert's arrays
+    assert back.labelled == r.labelled and back.moves == r.moves and back.expert_acted == r.expert_acted
+    for a, b in zip(back.labels, r.labels):
+        np.testing.assert_array_equal(a["pos"], b["pos"])
+    np.testing.assert_array_equal(back.observations[-1]["rgb_top"], r.observations[-1]["rgb_top"])
+    cut = r.first_labels(3)  # a round's quota may end inside an episode: its first labels count
+    assert cut.labelled == 3 and len(cut.actions) == len(r.actions) and Rollout.load(cut.save(tmp_path / "c.npz")).labelled == 3
     # beta = 1: the expert acts at every step and succeeds within the oracle's four actions
     expert = learner_rollout(env, Hover(), seed=4_000_001, beta=1.0)
-    assert all(expert.expert_acted) and expert.rollout.success and len(expert.rollout.actions) == ACTIONS_PER_EPISODE
+    assert all(expert.expert_acted) and expert.success and len(expert.actions) == ACTIONS_PER_EPISODE
     env.close()
     with pytest.raises(SettingError, match=r"beta .* must be a number in \[0, 1\]"):
         learner_rollout(env, Hover(), seed=0, beta=1.5)
+    with pytest.raises(SettingError, match="give rollout an expert"):
+        rollout(env, Hover().act, 0, beta=0.5)
     (tmp_path / "junk.npz").write_bytes(b"junk")
     with pytest.raises(ValueError, match="not a readable labkit rollout"):
-        LearnerEpisode.load(tmp_path / "junk.npz")
+        Rollout.load(tmp_path / "junk.npz")
+
+
+def test_a_learner_episode_file_of_labkit_0_7_reads_as_a_labelled_rollout(tmp_path):
+    """0.7's LearnerEpisode.save wrote a label for every state, ``labelled`` (how many count) and its bookkeeping."""
+    env = dagger.dagger_env(TINY_SCALE.task, (32, 64))
+    r = learner_rollout(env, Hover(), seed=4_000_000)
+    env.close()
+    with np.load(r.save(tmp_path / "e.npz")) as data:
+        arrays = {k: data[k] for k in data.files}
+    arrays.update(labelled=np.array(5, np.int64), round=np.array(1, np.int64),
+                  action_budget=np.array(DAGGER_ACTION_BUDGET, np.int64), seconds=np.array(1.5))
+    np.savez(tmp_path / "old.npz", **arrays)
+    old = Rollout.load(tmp_path / "old.npz")
+    assert old.labelled == 5 and old.moves == r.moves[:5] and len(old.expert_acted) == len(old.actions)
 
 
 def test_aggregation_grows_the_data_by_the_labelled_states(demos):  # noqa: F811
@@ -213,12 +231,12 @@ def test_aggregation_grows_the_data_by_the_labelled_states(demos):  # noqa: F811
     env = dagger.dagger_env(TINY_SCALE.task, data.image_size)
     first, second = (learner_rollout(env, Hover(), seed=s) for s in (4_000_000, 4_000_001))
     env.close()
-    second.labelled = 3  # the episode that fills a round's quota counts its first labels only
-    only = AggregatedDataset(data, 2, frames=4)
-    both = AggregatedDataset(data, 2, [first, second], frames=4, repeat=2)
+    second = second.first_labels(3)  # the episode that fills a round's quota counts its first labels only
+    only = data.aggregate(2, frames=4)
+    both = data.aggregate(2, [first, second], frames=4, repeat=2)
     assert only.labels == 2 * ACTIONS_PER_EPISODE and len(only) == only.labels
     assert both.labels == only.labels + first.labelled + 3 and len(both) == 2 * both.labels
-    assert both.episodes == 4 and both.instructions[2:] == [first.rollout.instruction, second.rollout.instruction]
+    assert both.episodes == 4 and both.instructions[2:] == [first.instruction, second.instruction]
     assert both.tag["digest"] != only.tag["digest"] and both.meta["settings"]["dagger_data"]["labels"] == both.labels
     # the demonstrations' transitions are DemoDataset's, the learner's carry the expert's labels and their own frames
     plain = data.with_frames(4).batch(np.arange(8))
@@ -230,14 +248,21 @@ def test_aggregation_grows_the_data_by_the_labelled_states(demos):  # noqa: F811
     batch = both.batch(np.array([row, row + both.labels]))  # a repeat is the same transition
     assert torch.equal(batch["rgb_top"][0], batch["rgb_top"][1])
     for k, frame in enumerate(range(t - 3, t + 1)):
-        assert np.array_equal(batch["rgb_top"][0, k].numpy(), first.rollout.observations[frame]["rgb_top"])
+        assert np.array_equal(batch["rgb_top"][0, k].numpy(), first.observations[frame]["rgb_top"])
     np.testing.assert_array_equal(batch["pos"][0].numpy(), first.labels[t]["pos"])
-    assert int(batch["episode"][0]) == 2 and both[row]["instruction"] == first.rollout.instruction
+    assert int(batch["episode"][0]) == 2 and both[row]["instruction"] == first.instruction
     start = both.batch(np.array([only.labels]))  # the learner's first state repeats its first frame
-    assert all(np.array_equal(start["rgb_top"][0, k].numpy(), first.rollout.observations[0]["rgb_top"]) for k in range(4))
+    assert all(np.array_equal(start["rgb_top"][0, k].numpy(), first.observations[0]["rgb_top"]) for k in range(4))
     assert both.with_frames(1).batch(np.array([row]))["rgb_top"].shape[1] == 1
+    assert len(data) == data.labels == ACTIONS_PER_EPISODE * data.episodes  # the folder's dataset is unchanged
+    with pytest.raises(ValueError, match="episodes have different lengths"):
+        both.actions_by_step()
+    observations, actions = both.episode(2)
+    assert len(observations) == len(actions) == first.labelled
     with pytest.raises(SettingError, match="at least one demonstration or learner episode"):
-        AggregatedDataset(data, 0)
+        data.aggregate(0)
+    with pytest.raises(TypeError, match="without expert labels"):
+        data.aggregate(1, [Rollout(first.instruction, 0, first.observations, first.actions, False)])
 
 
 def test_first_grasp_missed_and_recovery():
@@ -274,9 +299,9 @@ def test_moves_by_step_count_the_states_no_demonstration_shows(tmp_path):
     # a file saved before the moves were kept reads as moves not recorded, and is not counted as any move
     path = hover.save(tmp_path / "old.npz")
     with np.load(path) as data:
-        arrays = {k: data[k] for k in data.files if k != dagger.MOVES_ARRAY}
+        arrays = {k: data[k] for k in data.files if k != "expert_move"}
     np.savez(path, **arrays)
-    old = LearnerEpisode.load(path)
+    old = Rollout.load(path)
     assert old.moves == [dagger.MOVE_NOT_RECORDED] * len(old.labels)
     with pytest.raises(ValueError, match="without its expert moves: roll it out again"):
         dagger.moves_by_step([old])
@@ -430,7 +455,7 @@ def test_a_wrong_loop_is_refused_and_leaves_the_folder_as_it_was(run, tmp_path, 
     shutil.copytree(folder, copy)
     before = contents(copy)
     with pytest.raises(SettingError, match=says):
-        dagger.compare(copy, TINY_SCALE, device="cpu", loop=loop)
+        dagger.compare(copy, TINY_SCALE, device="cpu", loop=guarded_loop(loop))
     assert contents(copy) == before
     # labkit's loop (or a right answer) on the same finished folder reads it all back, training nothing
     assert without_times(dagger.compare(copy, TINY_SCALE, device="cpu", loop=dagger.dagger_loop)) == without_times(whole)
@@ -445,7 +470,9 @@ def test_the_policies_and_episodes_of_a_run_are_found(run):
     last = dagger.policy_folder(folder, TINY_SCALE, 12)
     assert last == folder / "dagger" / "budget_00012" / "round_02" / "train" and (last / "last.pt").exists()
     episodes = dagger.round_episodes(folder, 12, 1)
-    assert len(episodes) == row["dagger"]["rounds"][1]["learner_episodes"] and all(ep.round == 1 for ep in episodes)
+    assert len(episodes) == row["dagger"]["rounds"][1]["learner_episodes"]
+    assert all(dagger.ROLLOUT_SEED + dagger.ROUND_SEED_STRIDE <= e.seed < dagger.ROLLOUT_SEED + 2 * dagger.ROUND_SEED_STRIDE
+               for e in episodes)  # round 1's seeds
     with pytest.raises(SettingError, match="method must be 'bc' or 'dagger'"):
         dagger.policy_folder(folder, TINY_SCALE, 12, "dagr")
     with pytest.raises(ValueError, match="round must be an integer from 0 to 2"):

@@ -133,11 +133,11 @@ def tiny_recipe():
 
 
 def tiny_scale():
-    from labkit.dagger import Scale
+    from labkit.dagger import Settings
     from labkit.training import Recipe
 
     recipe = Recipe("tiny", epochs=2, image_size=(16, 32), eval_every=0, batch_size=4, observation_size=(32, 64))
-    return Scale("tiny", budgets=(12,), rounds=2, eval_episodes=2, train_samples=48, recipe=recipe)  # tests/test_dagger.py's
+    return Settings("tiny", budgets=(12,), rounds=2, eval_episodes=2, train_samples=48, recipe=recipe)  # tests/test_dagger.py's
 
 
 def child_train(flags: str, name: str, cache_dir: str, demos: str, pause: bool) -> None:

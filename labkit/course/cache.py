@@ -196,11 +196,12 @@ def cached_dagger(loop=None, scale=None, device="auto", trainings: int | None = 
     to the working directory) and the results.
     """
     from labkit import dagger  # torch only when a notebook runs DAgger
+    from labkit.course.checks.dagger import guarded_loop
 
     scale = dagger.NOTEBOOK_SCALE if scale is None else scale
     folder = dagger_folder(scale, device)
     with folder_lock(shown(folder), "DAgger run"):  # held from here, so that the note says what this run finds
         note(f"{'going on with' if (folder / dagger.STATE_FILE).exists() else 'starting'} {shown(folder)}")
         results = dagger.compare(shown(folder), scale, workers=NOTEBOOK_WORKERS, device=device,
-                                 loop=dagger.dagger_loop if loop is None else loop, trainings=trainings)
+                                 loop=guarded_loop(dagger.dagger_loop if loop is None else loop), trainings=trainings)
     return shown(folder), results

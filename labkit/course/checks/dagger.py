@@ -5,6 +5,9 @@ The reference functions a student replaces, each with its check:
 - :func:`labkit.dagger.hovering_near` (is the tip where the expert's descent can start?): :func:`check_hovering_near`
 - :func:`labkit.dagger.dagger_loop` (roll out the latest policy, label, aggregate, retrain): :func:`check_dagger_loop`
 
+and :func:`guarded_loop`, which notebook 09's cache wraps round the student's loop before the real
+comparison runs it, so that a loop that breaks DAgger's rules is refused before it writes anything.
+
 The loop's check runs the answer on stand-ins: ``roll_out`` and ``retrain`` that only record how they
 were called and return names ("policy 1", "episode 2b"), so it takes milliseconds and names the
 DAgger rule an answer broke.
@@ -17,9 +20,10 @@ from typing import Any
 
 import numpy as np
 
+from labkit.argcheck import SettingError, is_int
 from labkit.course.checks.common import CheckFailed, call_answer, passed, shown, time_limit
 
-__all__ = ["check_hovering_near", "check_dagger_loop"]
+__all__ = ["check_hovering_near", "check_dagger_loop", "guarded_loop"]
 
 #: Learner episodes each stand-in round rolls out.
 EPISODES_PER_ROUND = 2
@@ -129,7 +133,7 @@ def check_hovering_near(fn: Callable[[Any, Any], bool]) -> None:
 
     The reference is :func:`labkit.dagger.hovering_near`.
     """
-    from labkit.dagger import HOVER_BAND_M, hovering_near  # labkit.dagger imports torch: the checks module does not
+    from labkit.expert import HOVER_BAND_M, hovering_near  # the simulator only when a check runs
 
     point = np.array([0.5, -0.1, 0.03])
     cases = 0
@@ -155,3 +159,57 @@ def check_hovering_near(fn: Callable[[Any, Any], bool]) -> None:
             mistake = "it is farther aside than above: the straight move down would be flatter than 45°"
         raise CheckFailed(f"hovering_near is wrong {on}: {mistake}.")
     return passed("hovering_near", cases)
+
+
+def guarded_loop(loop: Callable[..., list[Any]]) -> Callable[..., list[Any]]:
+    """``loop`` (a DAgger loop, :func:`labkit.dagger.dagger_loop`'s signature) refused as soon as it breaks a rule.
+
+    :func:`labkit.dagger.compare` trusts its loop. This wraps the ``roll_out`` and ``retrain`` it
+    is given, so that each call is checked *before* it runs: rounds 1 to ``rounds`` in order, each
+    rolled out once and then retrained once; each round rolls out the policy the previous round's
+    retrain returned (round 0's: the one the loop was given); each retrain gets every episode of the
+    rounds so far, in order. At the end it must have retrained every round and return the policies
+    of rounds 0 to ``rounds``. A break is a :class:`labkit.argcheck.SettingError` that names the rule.
+    """
+    def guarded(policy: Any, rounds: int, roll_out: Callable[[Any, int], list[Any]],
+                retrain: Callable[[list[Any], int], Any]) -> list[Any]:
+        policies: list[Any] = [policy]  # the policy of each round so far, as retrain returned it
+        rolled: dict[int, list[Any]] = {}  # each round's episodes, as rolled out
+
+        def checked_roll_out(previous: Any, r: Any) -> list[Any]:
+            if not is_int(r) or not 1 <= r <= rounds or r in rolled or r != len(policies):
+                raise SettingError(f"DAgger's loop rolled out round {shown(r)}: valid are rounds 1 to {rounds}, in "
+                                   f"order, each once, after the previous round's retraining (rolled out so far: "
+                                   f"{sorted(rolled)}, retrained: {list(range(1, len(policies)))})")
+            if previous is not policies[r - 1]:
+                given = next((f"round {k}'s" for k, p in enumerate(policies) if p is previous), shown(previous))
+                raise SettingError(f"DAgger's round {r} rolls out the latest policy, round {r - 1}'s; the loop gave "
+                                   f"another ({given})")
+            rolled[r] = list(roll_out(previous, r))
+            return list(rolled[r])
+
+        def checked_retrain(episodes: Any, r: Any) -> Any:
+            if not is_int(r) or r not in rolled or r != len(policies):
+                raise SettingError(f"DAgger's loop retrained round {shown(r)}: valid is the round just rolled out, "
+                                   f"once (rolled out so far: {sorted(rolled)}, retrained: "
+                                   f"{list(range(1, len(policies)))})")
+            given = list(episodes) if isinstance(episodes, (list, tuple)) else None
+            want = [episode for k in range(1, r + 1) for episode in rolled[k]]
+            if given is None or len(given) != len(want) or any(a is not b for a, b in zip(given, want)):
+                got = sorted({k for k, part in rolled.items() for episode in given or () if any(episode is e for e in part)})
+                raise SettingError(f"DAgger's round {r} trains on every learner episode of rounds 1 to {r}, in order "
+                                   f"({len(want)} episodes); the loop gave {len(given or ())} (from rounds {got})")
+            policies.append(retrain(given, r))
+            return policies[-1]
+
+        returned = loop(policy, rounds, checked_roll_out, checked_retrain)
+        if len(policies) != rounds + 1 or not isinstance(returned, (list, tuple)) or len(returned) != len(policies) \
+                or any(a is not b for a, b in zip(returned, policies)):
+            raise SettingError(f"DAgger's loop must retrain rounds 1 to {rounds} once each and return the policies "
+                               f"of rounds 0 to {rounds}, oldest first; it retrained {list(range(1, len(policies)))} "
+                               f"and returned {shown(returned)}")
+        return list(returned)
+
+    guarded.__name__ = getattr(loop, "__name__", "loop")
+    guarded.__doc__ = getattr(loop, "__doc__", None)
+    return guarded
