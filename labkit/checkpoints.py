@@ -9,17 +9,13 @@ the errors a bad file gives belong together, apart from the network itself.
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 from typing import Any
 
 import torch
 
 import labkit
-from labkit.atomic import atomic_write
-from labkit.policy import Policy, PolicyConfig, config_from_dict, get_config
-
-CHECKPOINT_FORMAT = 1
+from labkit.policy import CHECKPOINT_FORMAT, Policy, PolicyConfig, config_from_dict, get_config
 
 #: Parameters that moved (older checkpoints still load): old name → new name. labkit 0.3.0 kept a
 #: keypoint query in ``keypoints.query``; labkit 0.4.0 kept the keypoints and their
@@ -45,15 +41,8 @@ class CheckpointError(ValueError):
 
 
 def save_policy(policy: Policy, path: str | Path, half: bool = False, extra: dict[str, Any] | None = None) -> Path:
-    """Write a checkpoint (weights, config, labkit version) atomically; ``half`` stores fp16 weights."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    state = {k: (v.half() if half and v.is_floating_point() else v) for k, v in policy.state_dict().items()}
-    payload = {"format": CHECKPOINT_FORMAT, "labkit_version": labkit.__version__,
-               "config": dataclasses.asdict(policy.config), "state_dict": state, "extra": extra or {}}
-    with atomic_write(path) as file:
-        torch.save(payload, file)
-    return path
+    """Write a checkpoint (weights, config, labkit version) atomically; ``half`` stores fp16 weights: :meth:`Policy.save`."""
+    return policy.save(path, half=half, extra=extra)
 
 
 def load_policy(path: str | Path, config: str | PolicyConfig | None = None) -> Policy:

@@ -25,6 +25,7 @@ import dataclasses
 import math
 import numbers
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -33,6 +34,8 @@ import torch.nn.functional as F
 from torch import nn
 from torchvision.models import resnet18
 
+import labkit
+from labkit.atomic import atomic_write
 from labkit.catalog import NUM_SEMANTIC_IDS
 from labkit.embedding import DEFAULT_EMBEDDING_DIM, ObjectEmbedding, aligned_input
 from labkit.argcheck import int_in_range
@@ -132,7 +135,8 @@ CONFIGS: dict[str, PolicyConfig] = {
 }
 #: Which configurations are the paper's network (no keypoints) and which are labkit's.
 PAPER_CONFIGS = ("paper", "no_embedding", "paper_no_stacking")
-KEYPOINT_CONFIGS = ("ours", "no_stacking")
+#: Version of the checkpoint file :meth:`Policy.save` writes (:mod:`labkit.checkpoints` reads it).
+CHECKPOINT_FORMAT = 1
 
 
 def get_config(name: str, **overrides: Any) -> PolicyConfig:
@@ -359,6 +363,21 @@ class Policy(nn.Module):
             "rot": (rot / np.linalg.norm(rot)).astype(np.float32),
             "release": int(out["release"][0].item() > 0.5),
         }
+
+    def save(self, path: str | Path, half: bool = False, extra: dict[str, Any] | None = None) -> Path:
+        """Write this policy as a checkpoint (atomic): its weights, config and labkit's version, and ``extra``.
+
+        ``half`` stores fp16 weights (half the size; they load back as fp32).
+        :func:`labkit.load_policy` reads it back; :mod:`labkit.checkpoints` describes the format.
+        """
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        state = {k: (v.half() if half and v.is_floating_point() else v) for k, v in self.state_dict().items()}
+        payload = {"format": CHECKPOINT_FORMAT, "labkit_version": labkit.__version__,
+                   "config": dataclasses.asdict(self.config), "state_dict": state, "extra": extra or {}}
+        with atomic_write(path) as file:
+            torch.save(payload, file)
+        return path
 
 
 def _check_history(history: object, instruction: object) -> None:

@@ -193,6 +193,22 @@ def test_checkpoint_round_trip_and_mismatch(tmp_path):
     assert not list(tmp_path.glob(".*")), "atomic save leaves no temp file"
 
 
+def test_a_homework_saves_its_policy_and_loads_it_back_through_labkits_top_level_names(tmp_path):
+    """The promise to homework: ``labkit.Policy.from_config(name)``, ``policy.save(path)``, ``labkit.load_policy(path)``."""
+    import labkit
+
+    policy = labkit.Policy.from_config("ours", image_size=(16, 32)).eval()
+    batch = _batch(policy.config)
+    path = policy.save(tmp_path / "mine" / "policy.pt", extra={"student": "me"})
+    assert path == tmp_path / "mine" / "policy.pt" and save_policy(policy, tmp_path / "same.pt", extra={"student": "me"}).read_bytes() == path.read_bytes()
+    loaded = labkit.load_policy(path)
+    assert loaded.config == policy.config
+    with torch.no_grad():
+        assert torch.equal(loaded(batch)["pos"], policy(batch)["pos"])
+    assert torch.load(path, weights_only=True)["extra"] == {"student": "me"}
+    assert policy.save(tmp_path / "half.pt", half=True).stat().st_size < 0.6 * path.stat().st_size
+
+
 def test_policy_acts_in_the_env(encoder):
     from labkit.env import PutInEnv
 
