@@ -11,8 +11,7 @@ state-reading expert (:mod:`labkit.expert`), the episode loop that records its l
 This module holds the comparison, its settings and its results.
 
 Episodes leave room to try again (:data:`DAGGER_ACTION_BUDGET` actions, where the oracle's script
-has four): a policy that misses a grip can press again. The env, its success test and the oracle's
-demonstrations are unchanged.
+has four): a policy that misses a grip can press again.
 
 The experiment (:func:`compare`) is fair by construction: at each budget of expert labels, BC
 trains on that many labels of demonstrations (four per episode), DAgger on fewer demonstrations
@@ -69,9 +68,9 @@ from labkit.stats import success_interval
 from labkit.tasks import DEFAULT_DISTRACTORS, Task
 from labkit.training import Recipe, TrainResult, get_recipe, precision_name, train, trained_config
 
-__all__ = ["CLI_SCALE", "DAGGER_ACTION_BUDGET", "DaggerSettingsError", "EXPERT_STEP_NAMES", "GRASP_ACTION", "HOVER_BAND_M",
-           "MOVE_NOT_RECORDED", "MissedGrip", "PUT_DOWN", "PUT_DOWN_CLEARANCE_M",
-           "NOTEBOOK_SCALE", "SCALES", "Settings", "check_run", "compare", "conclusion", "dagger_env", "dagger_loop",
+__all__ = ["CLI_SCALE", "DAGGER_ACTION_BUDGET", "DaggerSettingsError", "EXPERT_STEP_NAMES", "GRASP_ACTION",
+           "HOVER_BAND_M", "MOVE_NOT_RECORDED", "MissedGrip", "NOTEBOOK_SCALE", "PUT_DOWN", "PUT_DOWN_CLEARANCE_M",
+           "SCALES", "Settings", "check_run", "compare", "conclusion", "dagger_env", "dagger_loop",
            "default_results", "expert_action", "expert_step", "expert_waypoint", "first_grasp_missed",
            "format_results", "hovering_near", "learner_rollout", "load_results", "moves_by_step", "off_plan_share",
            "oracle_moves_by_step", "policy_folder", "recovery", "round_episodes"]
@@ -165,7 +164,7 @@ class Settings:
             raise SettingError(f"budgets must be different label counts, got {shown(self.budgets)}")
         int_in_range(self.rounds, "rounds", 1, MAX_ROUNDS)
         number_in_interval(self.demo_share, "demo_share (the budget's share of demonstration labels)", open_low=True,
-                        open_high=True)
+                           open_high=True)
         number_in_interval(self.beta, "beta (the chance per step that the expert acts, in round 1)")
         int_in_range(self.eval_episodes, "eval_episodes", 1, MAX_EVAL_EPISODES)
         positive_int(self.train_samples, "train_samples (samples per training run)")
@@ -349,10 +348,6 @@ def _test(ctx: _Context, policy) -> dict[str, Any]:
             "test_seeds": [result["seeds"][0], result["seeds"][-1]], "eval_s": round(time.perf_counter() - started, 2)}
 
 
-def _train_s(trained: TrainResult) -> float:
-    return round(sum(h.get("train_s", 0.0) for h in trained.history), 2)
-
-
 def _bc_folder(out: Path, n: int) -> Path:
     return out / "bc" / f"demos_{n:05d}"
 
@@ -405,7 +400,7 @@ def _bc(ctx: _Context, n: int) -> tuple[dict[str, Any], Any]:
     data = ctx.demos.aggregate(n, frames=ctx.frames, repeat=_repeat(ctx.scale, labels), tag={"bc": n})
     note(f"dagger: BC on {n} demonstrations ({labels} labels)")
     trained = _train(ctx, data, _bc_folder(ctx.out, n))
-    entry = {"demos": n, "labels": labels, "repeat": data.repeat, "train_s": _train_s(trained), **_test(ctx, trained.policy)}
+    entry = {"demos": n, "labels": labels, "repeat": data.repeat, "train_s": round(sum(h.get("train_s", 0.0) for h in trained.history), 2), **_test(ctx, trained.policy)}
     note(f"dagger: BC on {n} demonstrations: {entry['successes']}/{entry['episodes']} held-out successes")
     ctx.state["bc"][key] = entry
     ctx.save()
@@ -413,12 +408,9 @@ def _bc(ctx: _Context, n: int) -> tuple[dict[str, Any], Any]:
 
 
 def _roll_out_round(ctx: _Context, budget: int, r: int, quota: int, policy) -> list[Rollout]:
-    """Round ``r``'s learner episodes of ``policy`` until ``quota`` labels.
-
-    An episode the ledger lists is read back from its file; the rest are rolled out, saved, and
-    listed (seed, labels counted, seconds) in ``state.json`` one by one, so that a killed run
-    goes on from the first episode it had not listed.
-    """
+    """Round ``r``'s learner episodes of ``policy`` until ``quota`` labels: an episode the ledger lists is read
+    back from its file; the rest are rolled out, saved, and listed (seed, labels counted, seconds) in
+    ``state.json`` one by one, so that a killed run goes on from the first episode it had not listed."""
     folder = _round_folder(ctx.out, budget, r) / "episodes"
     folder.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(folder)  # of a killed run (compare holds the lock of the folder above it)
@@ -480,7 +472,7 @@ def _retrain(ctx: _Context, budget: int, r: int, learner: list[Rollout]) -> Any:
              "expert_share": round(float(np.mean([a for episode in new for a in episode.expert_acted])), 4),
              "learner_success_rate": round(float(np.mean([episode.success for episode in new])), 4),
              "learner_missed_grasp": sum(first_grasp_missed(episode) for episode in new), "repeat": data.repeat,
-             "rollout_s": round(sum(e["seconds"] for e in listed), 2), "train_s": _train_s(trained),
+             "rollout_s": round(sum(e["seconds"] for e in listed), 2), "train_s": round(sum(h.get("train_s", 0.0) for h in trained.history), 2),
              **_test(ctx, trained.policy)}
     note(f"dagger: budget {budget}, round {r}: {entry['successes']}/{entry['episodes']} held-out successes")
     run["rounds"].append(entry)
@@ -547,8 +539,7 @@ def check_run(out: str | Path, scale: Settings, *, workers: int = 1,
 
     A refusal says what is valid: a ``scale`` that is no :class:`Settings`, ``workers`` beyond this
     machine's limit, a device it lacks, a folder of other settings (:class:`DaggerSettingsError`) or
-    one that is not a DAgger folder (:class:`FileExistsError`). A folder with labkit's lock file and
-    no ``state.json`` yet (a run starting in it) passes here: :func:`compare` judges it again, holding its lock.
+    not a DAgger folder (:class:`FileExistsError`; one with a lock file and no state yet passes here).
     """
     if not isinstance(scale, Settings):
         raise TypeError(f"scale must be a labkit.dagger.Settings (e.g. CLI_SCALE, NOTEBOOK_SCALE), got {type(scale).__name__}")

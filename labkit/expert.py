@@ -15,6 +15,7 @@ action in the current state, so that a rollout records a label for every state i
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -44,17 +45,22 @@ HOVER_BAND_M = (APPROACH_HEIGHT_M / 2, 1.5 * APPROACH_HEIGHT_M)
 MAX_DEMONSTRATIONS = 100_000
 
 
+def _aside_m(tip: Sequence[float], point: Sequence[float]) -> float:
+    """How far the tip is from ``point`` on the table (x and y), in metres; ``math`` for scalars, so that
+    the expert's labels are the same bits on every CPU (as the simulator's geometry, :mod:`labkit.geometry`)."""
+    return math.hypot(float(tip[0]) - float(point[0]), float(tip[1]) - float(point[1]))
+
+
 def _over(tip: np.ndarray, point: np.ndarray, radius_m: float) -> bool:
     """Whether the tip is over ``point``: closer on the table (x, y) than ``radius_m``."""
-    return bool(np.hypot(*(np.asarray(tip) - np.asarray(point))[:2]) < radius_m)
+    return _aside_m(tip, point) < radius_m
 
 
 def hovering_near(tip: Sequence[float], point: Sequence[float]) -> bool:
     """Whether the tip hovers where the descent onto ``point`` can start: :data:`HOVER_BAND_M` above it,
     and no farther aside (on the table) than it is above, so that the straight move down is steeper than 45°."""
-    tip, point = np.asarray(tip), np.asarray(point)
-    above_m = float(tip[2] - point[2])
-    aside_m = float(np.hypot(*(tip - point)[:2]))
+    above_m = float(tip[2]) - float(point[2])
+    aside_m = _aside_m(tip, point)
     return HOVER_BAND_M[0] <= above_m <= HOVER_BAND_M[1] and aside_m <= above_m
 
 

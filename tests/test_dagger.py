@@ -595,3 +595,10 @@ def test_the_command_continues_a_finished_run_and_writes_its_results(run, tmp_pa
     assert without_times(dagger.load_results(out)) == without_times(json.loads(json.dumps(table)))
     refused(["dagger", "--out", str(folder), "--results", str(out), "--device", "cpu", "--beta", "0.5"],
             "other settings (beta differ)", capsys, tmp_path)
+
+
+def test_the_settings_old_name_warns_and_is_the_new_class():
+    with pytest.warns(DeprecationWarning, match="use labkit.dagger.Settings"):
+        assert dagger.Scale is Settings
+    with pytest.raises(AttributeError, match="no attribute 'AggregatedDataset'"):
+        dagger.AggregatedDataset  # noqa: B018 - gone: DemoDataset.aggregate

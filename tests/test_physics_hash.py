@@ -110,7 +110,8 @@ def test_the_episodes_cover_crowds_lookalikes_and_held_out_wordings():
 
 
 #: The modules that decide an episode's bytes (scene, physics inputs, oracle, meshes).
-SIMULATOR_MODULES = ("env", "kinematics", "oracle", "assets", "tasks", "catalog", "episodes", "rollouts", "geometry")
+SIMULATOR_MODULES = ("env", "kinematics", "oracle", "expert", "assets", "tasks", "catalog", "episodes", "rollouts",
+                     "geometry")
 #: numpy calls whose result can depend on the CPU: BLAS/LAPACK, and float kernels numpy dispatches
 #: per instruction set (AVX-512 SVML among them); labkit.geometry and math do these the same everywhere.
 CPU_DEPENDENT_NUMPY = {
