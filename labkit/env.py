@@ -11,6 +11,12 @@ steps (never a wall-clock timeout: the same seed gives the same episode, bit
 for bit, on any machine). With ``release=0`` the cup is on: it grips the first
 item the tip touches and the move stops there. With ``release=1`` the cup is
 off and drops what it holds at the end of the move.
+
+Why one module of about 760 lines: stage 1 is one environment, and notebook 01 reads it top to
+bottom in three parts, each needing the one before: the pure rules a student writes again (the
+release rule, the success test, the layout), then the scene in pybullet (its bodies, the moves,
+the grip), then :class:`PutInEnv`, the Gymnasium class, with its ground-truth queries
+(:class:`SceneQueries`). Split, a reader of the class would chase its rules through three files.
 """
 
 from __future__ import annotations
