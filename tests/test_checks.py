@@ -44,6 +44,21 @@ def test_unanswered_exercise_shows_its_hint() -> None:
             check(unanswered)
 
 
+def test_a_printout_says_whose_answer_it_shows(capsys: pytest.CaptureFixture[str]) -> None:
+    """An unanswered exercise falls back to labkit's function: a cell must not call that answer "yours"."""
+    def unanswered(x):
+        raise NotImplementedError("double it")
+
+    fallback, answered = checks.exercise(unanswered, lambda x: 2 * x), checks.exercise(lambda x: x + x, lambda x: 2 * x)
+    with pytest.raises(ValueError, match="before asking whose"):
+        checks.whose(fallback, "rule")
+    assert fallback(2) == answered(2) == 4
+    assert checks.whose(fallback, "rule") == "labkit's rule (yours is not answered yet)"
+    assert checks.whose(answered, "rule") == "your rule"
+    assert checks.whose(lambda x: x, "test") == "your test"  # a student's own function, not wrapped
+    capsys.readouterr()
+
+
 def test_a_crash_becomes_feedback() -> None:
     fails(checks.check_stack_frames, lambda history, n: history[n], "raised IndexError", "history of 1")
 

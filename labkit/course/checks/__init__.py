@@ -27,7 +27,7 @@ here, so ``labkit.course.checks.check_...`` is the name a notebook uses.
 """
 
 from labkit.course.checks.common import CheckFailed
-from labkit.course.checks.fallback import exercise
+from labkit.course.checks.fallback import exercise, whose
 from labkit.course.checks.env import check_release_rule, check_to_container_frame, check_rests_inside
 from labkit.course.checks.oracle import check_waypoint, check_yaw_quat
 from labkit.course.checks.demos import HURRIED_MOVE_STEPS, check_algorithm_1, check_failure_filter
@@ -41,6 +41,7 @@ from labkit.course.checks.dagger import check_dagger_loop, check_hovering_near
 __all__ = [
     "CheckFailed",
     "exercise",  # the notebooks' wrapper of an answer: labkit's version until it is answered
+    "whose",  # what a printout calls that answer: "your rule", or labkit's
     "HURRIED_MOVE_STEPS",  # notebook 03 shows the failure filter on an arm this hurried
     "check_release_rule",
     "check_to_container_frame",

@@ -12,7 +12,7 @@ import functools
 from collections.abc import Callable
 from typing import Any, TypeVar
 
-__all__ = ["exercise"]
+__all__ = ["exercise", "whose"]
 
 R = TypeVar("R")
 
@@ -25,6 +25,7 @@ def exercise(student_fn: Callable[..., R], reference_fn: Callable[..., R]) -> Ca
     whose source would give the answer away), and ``reference_fn`` answers this call and every
     later one. Otherwise ``student_fn`` is used.
     Any other exception from ``student_fn`` propagates: a wrong answer should be seen.
+    Whose answer a call gave, :func:`whose` says (so a cell's printout never calls labkit's "yours").
     """
     use_reference = False
 
@@ -33,10 +34,24 @@ def exercise(student_fn: Callable[..., R], reference_fn: Callable[..., R]) -> Ca
         nonlocal use_reference
         if not use_reference:
             try:
-                return student_fn(*args, **kwargs)
+                result = student_fn(*args, **kwargs)
+                call.answered = True
+                return result
             except NotImplementedError:
                 use_reference = True
+                call.answered = False
                 print("Exercise not answered yet: the cells below use labkit's own version until you answer it.")
         return reference_fn(*args, **kwargs)
 
+    call.answered = None  # not known before its first call
     return call
+
+
+def whose(fn: Callable[..., Any], what: str) -> str:
+    """``"your <what>"`` if :func:`exercise`'s ``fn`` answered with the student's function, else
+    ``"labkit's <what> (yours is not answered yet)"``: what a printout calls the answer it shows.
+    Call it after ``fn``: before its first call nobody knows whose answer it gives."""
+    answered = getattr(fn, "answered", True)  # a plain function is the student's own
+    if answered is None:
+        raise ValueError(f"call {getattr(fn, '__name__', 'the exercise')} before asking whose answer it gave")
+    return f"your {what}" if answered else f"labkit's {what} (yours is not answered yet)"
