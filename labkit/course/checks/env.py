@@ -5,6 +5,9 @@ The reference functions a student replaces, each with its check:
 - :func:`labkit.env.release_rule` (what the suction cup holds after an action): :func:`check_release_rule`
 - :func:`labkit.env.to_container_frame` (a point in a container's frame): :func:`check_to_container_frame`
 - :func:`labkit.env.rests_inside` (the success test): :func:`check_rests_inside`
+
+and the homework's hidden test, :func:`grade_closest_gap` (``my_closest_gap``), which compares the
+answer with an independent computation on scenes the notebook does not build.
 """
 
 from __future__ import annotations
@@ -16,10 +19,13 @@ import numpy as np
 from labkit.catalog import Item
 from labkit.course.checks.common import (CheckFailed, finite_numbers, STAR, PAN, call_answer, passed, fmt, close, item_text, shown,
                                          time_limit)
-from labkit.env import INSIDE_Z_TOLERANCE_M, release_rule, rests_inside, to_container_frame
+from labkit.env import INSIDE_Z_TOLERANCE_M, PutInEnv, release_rule, rests_inside, to_container_frame
 from labkit.kinematics import quat_to_matrix
 
-__all__ = ["check_release_rule", "check_to_container_frame", "check_rests_inside"]
+__all__ = ["check_release_rule", "check_to_container_frame", "check_rests_inside", "grade_closest_gap"]
+
+#: The scenes the homework's hidden test asks about: (distractors, seeds). The notebook's are 4 distractors, seeds 0-39.
+GRADE_SCENES = ((1, (9_100, 9_101)), (2, (9_200, 9_201, 9_202)), (3, (9_300, 9_301, 9_302)))
 
 
 @time_limit()
@@ -162,3 +168,76 @@ def check_rests_inside(fn: Callable[..., bool]) -> None:
         if bool(got) != want:
             raise CheckFailed(f"rests_inside returned {bool(got)} for {where} ({on}); {rule}.")
     return passed("rests_inside", len(cases))
+
+
+def _gaps(env: object) -> list[tuple[float, tuple[Item, Item], float, float]]:
+    """Every pair of the scene's items: (gap, pair, centre distance, sum of radii), in ``env.items`` order."""
+    pairs = []
+    for i, a in enumerate(env.items):
+        for b in env.items[i + 1:]:
+            (xa, ya, _), _ = env.item_pose(a)
+            (xb, yb, _), _ = env.item_pose(b)
+            centre = float(np.hypot(xa - xb, ya - yb))
+            radii = env.shape_info(a).radius_m + env.shape_info(b).radius_m
+            pairs.append((centre - radii, (a, b), centre, radii))
+    return pairs
+
+
+@time_limit()
+def grade_closest_gap(fn: Callable[[object], tuple[float, tuple[Item, Item]]]) -> None:
+    """Grade ``fn(env) -> (gap, (item, item))`` (notebook 01's homework, hidden test).
+
+    The reference is computed here: over every pair of ``env.items``, the distance between the two
+    centres on the table (x, y) less both footprint radii, the smallest; on scenes of 1 to 3
+    distractors and seeds the notebook does not use. Raises :class:`CheckFailed` naming what is wrong;
+    prints nothing (a hidden test's cell keeps the output it has).
+    """
+    for distractors, seeds in GRADE_SCENES:
+        env = PutInEnv(n_distractors=distractors)
+        try:
+            for seed in seeds:
+                env.reset(seed=seed)
+                _grade_one_gap(fn, env, f"for the scene of seed {seed} with {distractors} distractor(s)")
+        finally:
+            env.close()
+
+
+def _grade_one_gap(fn: Callable[[object], tuple[float, tuple[Item, Item]]], env: object, on: str) -> None:
+    """One scene: the answer's gap and pair against the smallest of :func:`_gaps`."""
+    got = call_answer("closest_gap", fn, env, on=on)
+    pairs = _gaps(env)
+    gap, pair, centre, radii = min(pairs, key=lambda p: p[0])
+    expected = "return (gap in metres, (item, item))"
+    if not (isinstance(got, (tuple, list)) and len(got) == 2):
+        raise CheckFailed(f"closest_gap returned {shown(got)} {on}; {expected}")
+    got_gap, got_pair = got
+    try:
+        got_gap = float(got_gap)
+    except (TypeError, ValueError):
+        raise CheckFailed(f"closest_gap returned the gap {shown(got_gap)} {on}; {expected}") from None
+    if not (isinstance(got_pair, (tuple, list)) and len(got_pair) == 2
+            and all(isinstance(item, (tuple, list)) and len(item) == 2 for item in got_pair)):
+        raise CheckFailed(f"closest_gap returned the pair {shown(got_pair)} {on}; {expected}, each item a "
+                          "(color, shape) pair as env.items lists them")
+    got_items = {tuple(item) for item in got_pair}
+    if abs(got_gap - gap) > ATOL_GAP_M:
+        if any(abs(got_gap - c) < ATOL_GAP_M for _, _, c, _ in pairs):
+            mistake = "that is a distance between two centres; a gap takes both footprint radii away from it"
+        elif any(abs(got_gap - (c - env.shape_info(p[0]).radius_m)) < ATOL_GAP_M or
+                abs(got_gap - (c - env.shape_info(p[1]).radius_m)) < ATOL_GAP_M for _, p, c, _ in pairs):
+            mistake = "it takes one radius away; a gap takes away both items' footprint radii"
+        elif abs(got_gap - max(p[0] for p in pairs)) < ATOL_GAP_M:
+            mistake = "that is the largest gap; the homework asks for the pair that comes closest"
+        elif any(abs(got_gap - p[0]) < ATOL_GAP_M for p in pairs):
+            mistake = "that is the gap of another pair, not the smallest of all pairs of env.items"
+        else:
+            mistake = ("a gap is the distance between two items' centres on the table (x and y) less both "
+                       "footprint radii (env.shape_info(item).radius_m), the smallest over every pair of env.items")
+        raise CheckFailed(f"closest_gap returned a gap of {1000 * got_gap:.1f} mm {on}: {mistake}.")
+    if got_items != set(pair):
+        raise CheckFailed(f"closest_gap returned the right gap {on} but the pair {item_text(tuple(got_pair[0]))} and "
+                          f"{item_text(tuple(got_pair[1]))}; return the two items whose gap it is")
+
+
+#: Tolerance on a gap (metres): float32 positions, a float64 sum.
+ATOL_GAP_M = 1e-6

@@ -4,6 +4,11 @@ The reference functions a student replaces, each with its check:
 
 - :func:`labkit.stats.success_interval` (the Wilson interval of a success rate): :func:`check_success_interval`
 - :func:`labkit.stats.average_success` (the mean validation success from an epoch on, not the best): :func:`check_average_success`
+
+and the homework's hidden test, :func:`grade_distractor_sweep` (``my_distractor_sweep``), which compares
+the answer with :func:`labkit.evaluation.evaluate` run on other counts and episodes than the
+notebook's, with a stand-in policy (:mod:`labkit.course.checks.standins`) whose rates change with
+the seeds and the count.
 """
 
 from __future__ import annotations
@@ -14,9 +19,17 @@ import numpy as np
 
 from labkit.course.checks.common import CheckFailed, ATOL, finite_numbers, call_answer, passed, close, shown, time_limit
 from labkit.course.checks.kinds import WrongKind, not_finite, numbers
+from labkit.course.checks.standins import ChoosyExpert
+from labkit.evaluation import evaluate
 from labkit.stats import Z_95, success_interval
 
-__all__ = ["check_success_interval", "check_average_success"]
+__all__ = ["check_success_interval", "check_average_success", "grade_distractor_sweep"]
+
+#: The distractor counts and episodes per count the hidden test sweeps (the notebook's are 1 and 4, 20 episodes).
+GRADE_DISTRACTORS = (0, 2, 3)
+GRADE_EPISODES = 3
+#: Seconds the answer's sweep may take (the reference's takes about 2 s).
+GRADE_TIME_LIMIT_S = 60.0
 
 
 @time_limit()
@@ -100,3 +113,52 @@ def _one_number(got: object, on: str) -> float:
     if problem:
         raise CheckFailed(f"average_success returned {problem} {on}; return one number, a mean of success rates")
     return float(values)
+
+
+@time_limit("GRADE_TIME_LIMIT_S")
+def grade_distractor_sweep(fn: Callable[[object, tuple[int, ...], int], dict]) -> None:
+    """Grade ``fn(policy, counts, episodes) -> {count: success rate}`` (notebook 07's homework, hidden test).
+
+    The reference is :func:`labkit.evaluation.evaluate` with ``n_distractors=count`` on ``episodes``
+    seeds from :data:`labkit.experiment.TEST_SEED`, for counts and a number of episodes the notebook
+    does not use, with :class:`~labkit.course.checks.standins.ChoosyExpert` as the policy: an answer
+    that ignores an argument, uses other seeds, returns counts of successes or drops a count gets
+    other rates. Raises :class:`CheckFailed` naming what is wrong.
+    """
+    from labkit.experiment import TEST_SEED  # labkit.experiment imports torch: notebooks 01-03 import the checks without it
+
+    policy, counts, episodes = ChoosyExpert(), GRADE_DISTRACTORS, GRADE_EPISODES
+    on = f"for counts={counts} and episodes={episodes}"
+    got = call_answer("distractor_sweep", fn, policy, counts, episodes, on=on)
+    want = {n: evaluate(policy, episodes=episodes, seed=TEST_SEED, n_distractors=n, keep_rollouts=False)["success_rate"]
+            for n in counts}
+    _same_rates("distractor_sweep", got, want, episodes, on, "distractor count",
+                f"evaluate the policy with n_distractors=n on the `episodes` seeds from experiment.TEST_SEED "
+                f"({TEST_SEED}), the same seeds for every count")
+
+
+def _same_rates(name: str, got: object, want: dict, episodes: int, on: str, key: str, how: str) -> None:
+    """A sweep's answer ``{setting: rate}`` against the reference's; feedback saying what differs, never the rates."""
+    if not isinstance(got, dict):
+        raise CheckFailed(f"{name} returned {shown(got)} {on}; return a dict {{{key}: success rate}}")
+    if set(got) != set(want):
+        missing, extra = [k for k in want if k not in got], [k for k in got if k not in want]
+        said = "; ".join(part for part in (f"missing {missing}" if missing else "",
+                                           f"not asked for {extra}" if extra else "") if part)
+        raise CheckFailed(f"{name} returned the keys {list(got)} {on} ({said}); one key per {key} it is given, "
+                          "each of them")
+    values = {}
+    for k in want:
+        try:
+            values[k] = float(got[k])
+        except (TypeError, ValueError):
+            raise CheckFailed(f"{name} returned {shown(got[k])} for {k!r} {on}; a success rate is one number") from None
+    successes = {k: rate * episodes for k, rate in want.items()}
+    if (any(not 0.0 <= v <= 1.0 for v in values.values())
+            or all(abs(values[k] - successes[k]) < ATOL for k in want) and any(successes[k] > 0 for k in want)):
+        raise CheckFailed(f"{name} returned {shown(got)} {on}; a success rate is the fraction of the episodes that "
+                          "succeeded, in [0, 1], not a count of successes or a percent")
+    for k, rate in want.items():
+        if abs(values[k] - rate) > ATOL:
+            raise CheckFailed(f"{name}'s rate for {k!r} {on} is not the policy's: {how}, and keep each "
+                              "evaluation's success_rate")

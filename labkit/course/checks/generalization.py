@@ -6,6 +6,11 @@ The reference functions a student replaces, each with its check:
 - :func:`labkit.tasks.lookalikes` (the items that share a color or a shape with what an instruction names):
   :func:`check_lookalikes`
 - :func:`labkit.tasks.wording_of` (the wording a sentence was said in, its two items blanked out): :func:`check_wording_of`
+
+and the homework's hidden test, :func:`grade_wording_sweep` (``my_wording_sweep``), which compares the
+answer with :func:`labkit.evaluation.evaluate` on wordings and a number of episodes the notebook does
+not use, with a stand-in policy (:mod:`labkit.course.checks.standins`) whose rates change with the
+seeds and the wording.
 """
 
 from __future__ import annotations
@@ -15,10 +20,21 @@ from collections.abc import Callable
 from labkit import catalog
 from labkit.catalog import Instruction, Item
 from labkit.course.checks.common import CheckFailed, call_answer, item_text, passed, shown, time_limit
+from labkit.course.checks.experiment import _same_rates
 from labkit.course.checks.kinds import is_lazy
+from labkit.course.checks.standins import ChoosyExpert
+from labkit.evaluation import evaluate
 from labkit.tasks import HELD_OUT_WORDINGS, SEEN_WORDINGS, lookalikes, say
 
-__all__ = ["check_lookalikes", "check_wording_of"]
+__all__ = ["check_lookalikes", "check_wording_of", "grade_wording_sweep"]
+
+#: The wordings and episodes per wording the hidden test sweeps: a held-out one, one of a student's
+#: kind (capital, "please", period) and a seen one; none is the notebook's.
+GRADE_WORDINGS = ("move the {pick} in the {place}", "Please put the {pick} into the {place}.",
+                  "pick up the {pick} and put it in the {place}")
+GRADE_EPISODES = 3
+#: Seconds the answer's sweep may take (the reference's takes about 2 s).
+GRADE_TIME_LIMIT_S = 60.0
 
 #: Instructions the checks ask about: one of the template's, two-word shapes, and a pair whose colors repeat.
 _INSTRUCTIONS = (
@@ -99,3 +115,25 @@ def check_wording_of(fn: Callable[[str, Instruction], str]) -> None:
                 mistake = "replace the whole names ('" + " ".join(instruction.pick) + "'), and nothing else"
             raise CheckFailed(f"wording_of returned {shown(got)} for {sentence!r}: {mistake}.")
     return passed("wording_of", cases)
+
+
+@time_limit("GRADE_TIME_LIMIT_S")
+def grade_wording_sweep(fn: Callable[[object, tuple[str, ...], int], dict]) -> None:
+    """Grade ``fn(policy, wordings, episodes) -> {wording: success rate}`` (notebook 08's homework, hidden test).
+
+    The reference is :func:`labkit.evaluation.evaluate` with ``wording=w`` on ``episodes`` seeds from
+    :data:`labkit.generalization.GENERALIZATION_SEED`, for wordings and a number of episodes the
+    notebook does not use, with :class:`~labkit.course.checks.standins.ChoosyExpert` as the policy:
+    an answer that ignores an argument, uses other seeds, returns counts of successes or drops a
+    wording gets other rates. Raises :class:`CheckFailed` naming what is wrong.
+    """
+    from labkit.generalization import GENERALIZATION_SEED  # it imports torch: notebooks 01-03 import the checks without it
+
+    policy, wordings, episodes = ChoosyExpert(), GRADE_WORDINGS, GRADE_EPISODES
+    on = f"for wordings={wordings} and episodes={episodes}"
+    got = call_answer("wording_sweep", fn, policy, wordings, episodes, on=on)
+    want = {w: evaluate(policy, episodes=episodes, seed=GENERALIZATION_SEED, wording=w, keep_rollouts=False)["success_rate"]
+            for w in wordings}
+    _same_rates("wording_sweep", got, want, episodes, on, "wording",
+                f"evaluate the policy with wording=w on the `episodes` seeds from generalization.GENERALIZATION_SEED "
+                f"({GENERALIZATION_SEED}), the same seeds for every wording")
