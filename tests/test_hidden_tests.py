@@ -14,8 +14,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from labkit import evaluation, experiment, generalization
+import labkit
+from labkit import catalog, evaluation, experiment, generalization
 from labkit.course.checks import CheckFailed
+from labkit.course.checks.demos import grade_held_out_objects, grade_split_by_object
 from labkit.course.checks.env import grade_closest_gap
 from labkit.course.checks.experiment import grade_distractor_sweep
 from labkit.course.checks.generalization import grade_wording_sweep
@@ -204,3 +206,65 @@ def test_wording_sweep_reference_passes() -> None:
 def test_wording_sweep_wrong_answers_fail(mistake: str) -> None:
     answer, says = WORDING_WRONG[mistake]
     _fails(grade_wording_sweep, answer, says)
+
+
+# --------------------------------------------------------------------------- 03: my_held_out_objects, my_split_by_object
+
+
+def held_out_objects(rng):
+    return [(color, catalog.OBJECT_SHAPES[s]) for color, s in zip(catalog.OBJECT_COLORS, rng.permutation(5))]
+
+
+HELD_OUT_WRONG = {
+    "no randomness": (lambda rng: list(zip(catalog.OBJECT_COLORS, catalog.OBJECT_SHAPES)), "same pairing"),
+    "shapes with repeats": (lambda rng: [(c, str(rng.choice(catalog.OBJECT_SHAPES))) for c in catalog.OBJECT_COLORS],
+                            "one-to-one"),
+    "numpy's global generator": (lambda rng: [(c, catalog.OBJECT_SHAPES[s]) for c, s in
+                                              zip(catalog.OBJECT_COLORS, np.random.permutation(5))], "same seed"),
+    "four objects": (lambda rng: held_out_objects(rng)[:4], "one-to-one"),
+}
+
+
+def _picks(instructions):
+    return [labkit.parse_instruction(text).pick for text in instructions]
+
+
+def split_by_object(instructions, held_out):
+    picks = _picks(instructions)
+    return [e for e, p in enumerate(picks) if p not in held_out], [e for e, p in enumerate(picks) if p in held_out]
+
+
+SPLIT_WRONG = {
+    "nothing held out": (lambda instructions, held_out: (list(range(len(instructions))), []), "moves a held-out object"),
+    "by color only": (lambda instructions, held_out: (
+        [e for e, p in enumerate(_picks(instructions)) if p[0] not in {c for c, _ in held_out}],
+        [e for e, p in enumerate(_picks(instructions)) if p[0] in {c for c, _ in held_out}]), "is not held out"),
+    "swapped": (lambda instructions, held_out: split_by_object(instructions, held_out)[::-1], "swapped"),
+    "from 1": (lambda instructions, held_out: tuple([e + 1 for e in ids] for ids in split_by_object(instructions, held_out)),
+               "indexed from 0"),
+    "a word in the sentence": (lambda instructions, held_out: (
+        [e for e, t in enumerate(instructions) if not any(s in t for _, s in held_out)],
+        [e for e, t in enumerate(instructions) if any(s in t for _, s in held_out)]), "is not held out"),
+}
+
+
+def test_held_out_objects_reference_passes() -> None:
+    grade_held_out_objects(held_out_objects)
+    grade_held_out_objects(lambda rng: [(catalog.OBJECT_COLORS[c], s) for c, s in  # the other list shuffled
+                                        zip(rng.permutation(5), catalog.OBJECT_SHAPES)])
+
+
+@pytest.mark.parametrize("mistake", HELD_OUT_WRONG)
+def test_held_out_objects_wrong_answers_fail(mistake: str) -> None:
+    answer, says = HELD_OUT_WRONG[mistake]
+    _fails(grade_held_out_objects, answer, says)
+
+
+def test_split_by_object_reference_passes() -> None:
+    grade_split_by_object(split_by_object)
+
+
+@pytest.mark.parametrize("mistake", SPLIT_WRONG)
+def test_split_by_object_wrong_answers_fail(mistake: str) -> None:
+    answer, says = SPLIT_WRONG[mistake]
+    _fails(grade_split_by_object, answer, says)

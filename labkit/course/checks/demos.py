@@ -4,6 +4,10 @@ The reference functions a student replaces, each with its check:
 
 - :func:`labkit.episodes.failure_reason` (the failure filter f_eval): :func:`check_failure_filter`
 - :func:`labkit.demos.algorithm_1` (the paper's Algorithm 1): :func:`check_algorithm_1`
+
+and the homework's hidden tests, :func:`grade_held_out_objects` and :func:`grade_split_by_object`
+(``my_held_out_objects``, ``my_split_by_object``), on random generators and instruction lists the
+notebook does not use.
 """
 
 from __future__ import annotations
@@ -12,12 +16,17 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from labkit import catalog
 from labkit.course.checks.common import CheckFailed, call_answer, error_text, passed, shown, time_limit
 from labkit.env import PutInEnv
 from labkit.episodes import episode_seed, failure_reason
 from labkit.oracle import run_episode
 
-__all__ = ["HURRIED_MOVE_STEPS", "check_failure_filter", "check_algorithm_1"]
+__all__ = ["HURRIED_MOVE_STEPS", "check_failure_filter", "check_algorithm_1", "grade_held_out_objects",
+           "grade_split_by_object"]
+
+#: Seeds of the generators the hidden test gives ``my_held_out_objects`` (the notebook's is 0).
+GRADE_RNG_SEEDS = (1, 2, 3, 11, 12)
 
 
 def _episode(successes: Sequence[bool], failure: str | None = None) -> tuple[list[dict], list[dict]]:
@@ -182,3 +191,81 @@ def _check_kept_attempts(attempts: list[int], failed: list[int], want_attempts: 
         raise CheckFailed(f"algorithm_1 kept attempts {attempts} and counted {failed} as failed for "
                           f"{on}; attempts k = 0, 1, 2, … are tried in order, the first n successful "
                           "ones are kept, and every failed attempt before the last kept one is counted")
+
+
+@time_limit()
+def grade_held_out_objects(fn: Callable[[np.random.Generator], list]) -> None:
+    """Grade ``fn(rng) -> five (color, shape) objects, each color and each shape once`` (notebook 03's homework).
+
+    A random pairing has no one right value: each answer must be a one-to-one pairing of
+    :data:`labkit.catalog.OBJECT_COLORS` with :data:`~labkit.catalog.OBJECT_SHAPES`, drawn from the
+    generator it is given (the same generator state gives the same pairing, and other seeds other
+    pairings). Raises :class:`CheckFailed` naming what is wrong; prints nothing.
+    """
+    colors, shapes = set(catalog.OBJECT_COLORS), set(catalog.OBJECT_SHAPES)
+    pairings = set()
+    for seed in GRADE_RNG_SEEDS:
+        on = f"for np.random.default_rng({seed})"
+        got = call_answer("held_out_objects", fn, np.random.default_rng(seed), on=on)
+        if not (isinstance(got, (list, tuple)) and all(isinstance(o, (list, tuple)) and len(o) == 2 for o in got)):
+            raise CheckFailed(f"held_out_objects returned {shown(got)} {on}; return a list of (color, shape) objects")
+        objects = [tuple(o) for o in got]
+        if len(objects) != len(colors) or {c for c, _ in objects} != colors or {s for _, s in objects} != shapes:
+            raise CheckFailed(f"held_out_objects returned {objects} {on}; each of the {len(colors)} object colors and "
+                              f"each of the {len(shapes)} object shapes once (a one-to-one pairing)")
+        again = [tuple(o) for o in call_answer("held_out_objects", fn, np.random.default_rng(seed), on=on)]
+        if sorted(again) != sorted(objects):
+            raise CheckFailed(f"held_out_objects gave two pairings for two generators of the same seed {on}; draw "
+                              "the pairing from the rng it is given, not from another source of randomness")
+        pairings.add(frozenset(objects))
+    if len(pairings) == 1:
+        raise CheckFailed(f"held_out_objects gave the same pairing for the generators of seeds {GRADE_RNG_SEEDS}; "
+                          "the pairing is random: draw it from the rng it is given")
+
+
+def _grade_instructions() -> list[str]:
+    """Instructions the notebook's demonstrations do not have: every object once or more, random containers."""
+    rng = np.random.default_rng(303)
+    objects = [item for item in catalog.ITEMS if not catalog.is_container(item)]
+    containers = [item for item in catalog.ITEMS if catalog.is_container(item)]
+    picks = objects + [objects[i] for i in rng.integers(0, len(objects), size=7)]
+    order = rng.permutation(len(picks))
+    places = [containers[i] for i in rng.integers(0, len(containers), size=len(picks))]
+    return [catalog.format_instruction(picks[i], place) for i, place in zip(order, places)]
+
+
+@time_limit()
+def grade_split_by_object(fn: Callable[[list[str], list], tuple[list[int], list[int]]]) -> None:
+    """Grade ``fn(instructions, held_out) -> (train, test)`` episode indices (notebook 03's homework).
+
+    The reference is computed here: an episode is a test episode when its instruction's object to
+    move (its color and its shape) is held out, a training one otherwise; on instruction lists and
+    held-out sets the notebook does not use. Raises :class:`CheckFailed` naming what is wrong.
+    """
+    instructions = _grade_instructions()
+    for held_out in ([("red", "star"), ("blue", "round"), ("cyan", "flower"), ("orange", "block"),
+                      ("purple", "L-shaped block")], [("blue", "star")], []):
+        on = f"for {len(instructions)} instructions and held_out={held_out}"
+        got = call_answer("split_by_object", fn, list(instructions), [tuple(o) for o in held_out], on=on)
+        picks = [catalog.parse_instruction(text).pick for text in instructions]
+        want_test = [e for e, pick in enumerate(picks) if pick in held_out]
+        want_train = [e for e, pick in enumerate(picks) if pick not in held_out]
+        if not (isinstance(got, (list, tuple)) and len(got) == 2
+                and all(isinstance(ids, (list, tuple, range)) for ids in got)):
+            raise CheckFailed(f"split_by_object returned {shown(got)} {on}; return (train, test), two lists of "
+                              "episode indices")
+        train, test = (sorted(int(e) for e in ids) for ids in got)
+        if (train, test) == (want_train, want_test):
+            continue
+        if (train, test) == (want_test, want_train):
+            mistake = "train and test are swapped: the test episodes are those whose object is held out"
+        elif sorted(train + test) != list(range(len(instructions))):
+            mistake = "every episode is in exactly one of the two lists, indexed from 0"
+        elif any(e not in want_test for e in test):
+            e = next(e for e in test if e not in want_test)
+            mistake = (f"episode {e} ({instructions[e]!r}) is a test episode, but its object to move is not held out: "
+                       "both its color and its shape must match a held-out object")
+        else:
+            e = next(e for e in want_test if e not in test)
+            mistake = f"episode {e} ({instructions[e]!r}) moves a held-out object: it is a test episode"
+        raise CheckFailed(f"split_by_object is wrong {on}: {mistake}.")
