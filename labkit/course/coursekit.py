@@ -273,23 +273,6 @@ def _grading_metadata(cell: NotebookNode) -> dict[str, Any]:
     return {key: cell.metadata[key] for key in GRADING_KEYS if key in cell.metadata}
 
 
-# --------------------------------------------------------------------------- moved: exercise
-
-
-def __getattr__(name: str) -> Any:
-    """``coursekit.exercise``, deprecated: it is :func:`labkit.course.checks.exercise` (labkit 0.8 drops this name)."""
-    if name == "exercise":
-        import warnings
-
-        # the checks load only when the old name is used: making notebooks needs none of them
-        from labkit.course.checks import exercise
-
-        warnings.warn("labkit.course.coursekit.exercise is deprecated and will be removed in labkit 0.8: use "
-                      "labkit.course.checks.exercise (checks.exercise in a notebook)", DeprecationWarning, stacklevel=2)
-        return exercise
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
 # --------------------------------------------------------------------------- command line
 
 

@@ -3,7 +3,6 @@
 Why here, beside the checks: it is the one course-kit name a notebook calls besides a check, so a
 notebook needs only ``from labkit.course import checks``; and it costs nothing to import, where
 :mod:`labkit.course.coursekit` (which makes the student notebooks) pulls nbformat in.
-``labkit.course.coursekit.exercise`` is this same function, kept for labkit 0.7.
 """
 
 from __future__ import annotations
