@@ -4,18 +4,22 @@ The lab's stages are the modules of :mod:`labkit` (``labkit/env.py`` … ``labki
 this package holds what only the course uses:
 
 - :mod:`labkit.course.checks`: the exercises' checks, one module per notebook, named after the
-  stage it checks (``checks/env.py`` for notebook 01 … ``checks/generalization.py`` for 08), and
+  stage it checks (``checks/env.py`` for notebook 01 … ``checks/dagger.py`` for 09), and
   :func:`~labkit.course.checks.exercise`, the wrapper a notebook runs an answer through. A
   notebook needs nothing else from the course kit: ``from labkit.course import checks``.
 - :mod:`labkit.course.cache`: the notebooks' shared work (demonstrations, small trained
-  policies) cached by content under ``data/cache/`` (notebooks 04–08 import it too).
-- :mod:`labkit.course.coursekit`: student notebooks made from the instructor's ``solutions/``,
-  executed the same way every time, nbgrader's metadata and configuration (``python -m labkit
-  notebooks``); it pulls nbformat in, which no notebook needs.
+  policies) cached by content under ``data/cache/`` (notebooks 04–09 import it too).
+- :mod:`labkit.course.cells`: the one grammar of the course's cells (the solution and hidden-test
+  markers, the hints, what a cell is for), which everything below reads cells through.
+- :mod:`labkit.course.coursekit`: student notebooks made from the instructor's ``solutions/``
+  (``python -m labkit notebooks``), with :mod:`~labkit.course.execution` (notebooks executed the
+  same way every time) and :mod:`~labkit.course.nbgrader` (nbgrader's metadata, configuration and
+  preprocessors); they pull nbformat in, which no notebook needs.
 - :mod:`labkit.course.gradescope`: a Gradescope autograder for the notebooks (``python -m labkit
-  gradescope``): the bundle, and the grader its ``run_autograder`` calls.
+  gradescope``): :mod:`~labkit.course.bundle` (the zip), :mod:`~labkit.course.submission` (a
+  submission's files and answers), :mod:`~labkit.course.runner` (cells run in a kernel) and
+  :mod:`~labkit.course.results` (outcomes to Gradescope's results).
 - :mod:`labkit.course.summary`: the course in one table (notebook 08's last section).
 
-labkit 0.8 removed the old names ``labkit.coursekit``, ``labkit.cache`` and ``labkit.checks``
-(deprecated aliases of these modules since 0.7; CHANGELOG.md).
+The names these modules had before 0.8: CHANGELOG.md.
 """
