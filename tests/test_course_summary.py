@@ -1,4 +1,4 @@
-"""The course's closing table (notebook 08): each lesson's number read from the student's cache, or "not run yet"."""
+"""The course's closing table (notebook 09): each lesson's number read from the student's cache, or "not run yet"."""
 
 import json
 import shutil
@@ -35,7 +35,7 @@ def write_run(folder, success_rate, epochs=7, finished=True):
 
 def test_an_empty_cache_gives_not_run_yet_and_trains_nothing(tmp_cache):
     lessons = summary.course_summary()
-    assert [notebook for notebook, _, _ in lessons] == ["01", "02", "03", "04", "05", "06", "07", "08"]
+    assert [notebook for notebook, _, _ in lessons] == ["01", "02", "03", "04", "05", "06", "07", "08", "09"]
     assert all(result == summary.NOT_RUN for notebook, _, result in lessons if notebook != "01")
     assert lessons[0][2].startswith(f"{len(catalog.ITEMS)} catalog items")
     assert not (tmp_cache / "cache").exists()  # nothing collected, nothing trained
@@ -59,10 +59,27 @@ def test_what_the_cache_and_the_results_hold_is_read(tmp_cache):
     rows = json.loads((SHIPPED_RESULTS / "generalization.json").read_text())["rows"].values()
     lowest = min(rows, key=lambda row: row["successes"] / row["episodes"])
     assert lessons["08"].endswith(f": {lowest['successes']}/{lowest['episodes']}")
-    assert [notebook for notebook, result in lessons.items() if result == summary.NOT_RUN] == ["05"]
+    assert [notebook for notebook, result in lessons.items() if result == summary.NOT_RUN] == ["05", "09"]
 
 
 def test_other_settings_are_not_this_students(tmp_cache):
     cache.cached_demos(TINY_DEMOS, image_size=TINY_SIZE, workers=1)
     lessons = {notebook: result for notebook, _, result in summary.course_summary()}  # the notebooks' own settings
     assert lessons["02"] == lessons["03"] == summary.NOT_RUN
+
+
+def test_notebook_09s_comparison_is_read_from_its_state(tmp_cache):
+    from labkit import dagger
+
+    folder = cache.dagger_folder()
+    folder.mkdir(parents=True)
+    scale = dagger.NOTEBOOK_SCALE
+    budget = max(scale.budgets)
+    entry = {"successes": 3, "episodes": 20}
+    state = {"bc": {str(budget // 4): entry}, "dagger": {str(budget): {"rounds": [{"successes": 1, "episodes": 20}]}}}
+    (folder / dagger.STATE_FILE).write_text(json.dumps(state))
+    assert dict((n, r) for n, _, r in summary.course_summary())["09"] == summary.NOT_RUN  # a round still to train
+    state["dagger"][str(budget)]["rounds"] = [{"successes": k, "episodes": 20} for k in range(1, scale.rounds + 1)]
+    (folder / dagger.STATE_FILE).write_text(json.dumps(state))
+    assert dict((n, r) for n, _, r in summary.course_summary())["09"] == (
+        f"at {budget} labels: BC 3/20 held-out episodes, DAgger's last round {scale.rounds}/20")

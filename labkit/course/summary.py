@@ -1,9 +1,9 @@
 """What the course taught, notebook by notebook, each lesson beside the number the student's own run gave.
 
-Why: notebook 08 closes the course with that table, and its numbers must come from the student's
-runs, not from prose. They are already on disk: the notebooks' cache (:mod:`labkit.course.cache`:
-notebook 04's demonstrations, the runs of notebooks 04 and 05) and the experiments' results
-(``data/results/``, which notebooks 07 and 08 read). This module only reads them, for the
+Why: notebook 09, the last, closes the course with that table, and its numbers must come from the
+student's runs, not from prose. They are already on disk: the notebooks' cache
+(:mod:`labkit.course.cache`: notebook 04's demonstrations, the runs of notebooks 04 and 05, notebook
+09's comparison) and the experiments' results (``data/results/``, which notebooks 07 and 08 read). This module only reads them, for the
 notebooks' own settings; it never collects or trains, and a lesson whose result is not on disk
 says :data:`NOT_RUN`.
 """
@@ -47,7 +47,8 @@ def course_summary(n_demos: int = cache.NOTEBOOK_DEMOS,
 
     Read, never computed: notebook 04's cached demonstrations (``cached_demos(n_demos,
     image_size=image_size)``), the cached runs ``cached_train(name, demos)`` of notebooks 04 and 05
-    with the notebooks' defaults, and ``data/results/table2.json`` and ``generalization.json``.
+    with the notebooks' defaults, ``data/results/table2.json`` and ``generalization.json``, and
+    notebook 09's comparison (``cached_dagger``'s ``state.json``).
     """
     demos = _cached_demos(n_demos, image_size)
     runs = _cached_runs(demos)
@@ -74,6 +75,8 @@ def course_summary(n_demos: int = cache.NOTEBOOK_DEMOS,
          _experiment(results)),
         ("08", "training data with crowds, look-alikes and other words; tests on what training never asked",
          _generalization(results)),
+        ("09", "DAgger: the learner's own states labelled by an expert that reads the state, against BC at equal labels",
+         _dagger()),
     ]
 
 
@@ -131,3 +134,24 @@ def _generalization(results: Path) -> str:
     worst = [r for r in robust_rows if r["successes"] / r["episodes"] == lowest]  # ties named together
     return (f"the robust policy's lowest {'row' if len(worst) == 1 else 'rows'}, "
             f"{' and '.join(r['label'] for r in worst)}: {worst[0]['successes']}/{worst[0]['episodes']}")
+
+
+def _dagger() -> str:
+    """Notebook 09's comparison at its budget, from its cached ``state.json``: BC's and DAgger's last round's
+    held-out successes (:data:`NOT_RUN` until both are there)."""
+    # torch only when the table is asked for: labkit.dagger imports it
+    from labkit import dagger
+
+    try:
+        state = json.loads((cache.dagger_folder() / dagger.STATE_FILE).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return NOT_RUN
+    scale = dagger.NOTEBOOK_SCALE
+    budget = max(scale.budgets)
+    bc = state.get("bc", {}).get(str(budget // ACTIONS_PER_EPISODE))
+    rounds = state.get("dagger", {}).get(str(budget), {}).get("rounds", [])
+    if bc is None or len(rounds) < scale.rounds:
+        return NOT_RUN
+    last = rounds[scale.rounds - 1]
+    return (f"at {budget} labels: BC {bc['successes']}/{bc['episodes']} held-out episodes, "
+            f"DAgger's last round {last['successes']}/{last['episodes']}")
