@@ -19,8 +19,7 @@ import numpy as np
 
 from labkit.course.checks.common import CheckFailed, ATOL, finite_numbers, call_answer, passed, close, shown, time_limit
 from labkit.course.checks.kinds import WrongKind, not_finite, numbers
-from labkit.course.checks.standins import ChoosyExpert
-from labkit.evaluation import evaluate
+from labkit.course.checks.standins import grade_sweep
 from labkit.stats import Z_95, success_interval
 
 __all__ = ["check_success_interval", "check_average_success", "grade_distractor_sweep"]
@@ -127,38 +126,5 @@ def grade_distractor_sweep(fn: Callable[[object, tuple[int, ...], int], dict]) -
     """
     from labkit.experiment import TEST_SEED  # labkit.experiment imports torch: notebooks 01-03 import the checks without it
 
-    policy, counts, episodes = ChoosyExpert(), GRADE_DISTRACTORS, GRADE_EPISODES
-    on = f"for counts={counts} and episodes={episodes}"
-    got = call_answer("distractor_sweep", fn, policy, counts, episodes, on=on)
-    want = {n: evaluate(policy, episodes=episodes, seed=TEST_SEED, n_distractors=n, keep_rollouts=False)["success_rate"]
-            for n in counts}
-    _same_rates("distractor_sweep", got, want, episodes, on, "distractor count",
-                f"evaluate the policy with n_distractors=n on the `episodes` seeds from experiment.TEST_SEED "
-                f"({TEST_SEED}), the same seeds for every count")
-
-
-def _same_rates(name: str, got: object, want: dict, episodes: int, on: str, key: str, how: str) -> None:
-    """A sweep's answer ``{setting: rate}`` against the reference's; feedback saying what differs, never the rates."""
-    if not isinstance(got, dict):
-        raise CheckFailed(f"{name} returned {shown(got)} {on}; return a dict {{{key}: success rate}}")
-    if set(got) != set(want):
-        missing, extra = [k for k in want if k not in got], [k for k in got if k not in want]
-        said = "; ".join(part for part in (f"missing {missing}" if missing else "",
-                                           f"not asked for {extra}" if extra else "") if part)
-        raise CheckFailed(f"{name} returned the keys {list(got)} {on} ({said}); one key per {key} it is given, "
-                          "each of them")
-    values = {}
-    for k in want:
-        try:
-            values[k] = float(got[k])
-        except (TypeError, ValueError):
-            raise CheckFailed(f"{name} returned {shown(got[k])} for {k!r} {on}; a success rate is one number") from None
-    successes = {k: rate * episodes for k, rate in want.items()}
-    if (any(not 0.0 <= v <= 1.0 for v in values.values())
-            or all(abs(values[k] - successes[k]) < ATOL for k in want) and any(successes[k] > 0 for k in want)):
-        raise CheckFailed(f"{name} returned {shown(got)} {on}; a success rate is the fraction of the episodes that "
-                          "succeeded, in [0, 1], not a count of successes or a percent")
-    for k, rate in want.items():
-        if abs(values[k] - rate) > ATOL:
-            raise CheckFailed(f"{name}'s rate for {k!r} {on} is not the policy's: {how}, and keep each "
-                              "evaluation's success_rate")
+    grade_sweep("distractor_sweep", fn, "counts", GRADE_DISTRACTORS, GRADE_EPISODES, "n_distractors", "distractor count",
+                TEST_SEED, "experiment.TEST_SEED")

@@ -20,10 +20,8 @@ from collections.abc import Callable
 from labkit import catalog
 from labkit.catalog import Instruction, Item
 from labkit.course.checks.common import CheckFailed, call_answer, item_text, passed, shown, time_limit
-from labkit.course.checks.experiment import _same_rates
 from labkit.course.checks.kinds import is_lazy
-from labkit.course.checks.standins import ChoosyExpert
-from labkit.evaluation import evaluate
+from labkit.course.checks.standins import grade_sweep
 from labkit.tasks import HELD_OUT_WORDINGS, SEEN_WORDINGS, lookalikes, say
 
 __all__ = ["check_lookalikes", "check_wording_of", "grade_wording_sweep"]
@@ -129,11 +127,5 @@ def grade_wording_sweep(fn: Callable[[object, tuple[str, ...], int], dict]) -> N
     """
     from labkit.generalization import GENERALIZATION_SEED  # it imports torch: notebooks 01-03 import the checks without it
 
-    policy, wordings, episodes = ChoosyExpert(), GRADE_WORDINGS, GRADE_EPISODES
-    on = f"for wordings={wordings} and episodes={episodes}"
-    got = call_answer("wording_sweep", fn, policy, wordings, episodes, on=on)
-    want = {w: evaluate(policy, episodes=episodes, seed=GENERALIZATION_SEED, wording=w, keep_rollouts=False)["success_rate"]
-            for w in wordings}
-    _same_rates("wording_sweep", got, want, episodes, on, "wording",
-                f"evaluate the policy with wording=w on the `episodes` seeds from generalization.GENERALIZATION_SEED "
-                f"({GENERALIZATION_SEED}), the same seeds for every wording")
+    grade_sweep("wording_sweep", fn, "wordings", GRADE_WORDINGS, GRADE_EPISODES, "wording", "wording", GENERALIZATION_SEED,
+                "generalization.GENERALIZATION_SEED")
