@@ -18,6 +18,7 @@ import labkit
 from labkit import catalog, evaluation, experiment, generalization
 from labkit.course.checks import CheckFailed
 from labkit.course.checks.demos import grade_held_out_objects, grade_split_by_object
+from labkit.course.checks.embedding import grade_bins
 from labkit.course.checks.env import grade_closest_gap
 from labkit.course.checks.experiment import grade_distractor_sweep
 from labkit.course.checks.generalization import grade_wording_sweep
@@ -268,3 +269,35 @@ def test_split_by_object_reference_passes() -> None:
 def test_split_by_object_wrong_answers_fail(mistake: str) -> None:
     answer, says = SPLIT_WRONG[mistake]
     _fails(grade_split_by_object, answer, says)
+
+
+# --------------------------------------------------------------------------- 04: my_to_bins, my_from_bins
+
+
+def _to_bins(units, bins):
+    import torch
+
+    return torch.floor((units + 1.0) / 2.0 * bins).long().clamp(0, bins - 1)
+
+
+def _from_bins(index, bins):
+    return (index.float() + 0.5) / bins * 2.0 - 1.0
+
+
+def test_the_bins_homework_grades_the_reference():
+    grade_bins(_to_bins, _from_bins)
+
+
+@pytest.mark.parametrize("to_bins, from_bins, says", [
+    (lambda u, b: __import__("torch").round((u + 1) / 2 * b).long().clamp(0, b - 1), _from_bins, "round down"),
+    (lambda u, b: __import__("torch").floor((u + 1) / 2 * b).long(), _from_bins, "one past the last bin"),
+    (lambda u, b: __import__("torch").floor((u + 1) / 2 * b).clamp(0, b - 1), _from_bins, "is an integer"),
+    (lambda u, b: __import__("torch").floor((u + 1) / 2 * (b - 1)).long().clamp(0, b - 1), _from_bins, "round down"),
+    (lambda u, b: __import__("torch").floor(u * b).long().clamp(0, b - 1), _from_bins, "round down"),
+    (_to_bins, lambda i, b: i.float() / b * 2.0 - 1.0, "lower edge"),
+    (_to_bins, lambda i, b: (i.float() + 0.5) / b * 2.0, "half a bin's width above"),
+    (_to_bins, lambda i, b: (i + 0.5) / (b - 1) * 2.0 - 1.0, "half a bin's width above"),
+], ids=["rounds to nearest", "no clamp", "float indices", "bins - 1 wide", "no shift", "lower edges", "no shift back",
+        "bins - 1 back"])
+def test_the_bins_homework_fails_a_students_mistakes(to_bins, from_bins, says):
+    _fails(lambda _: grade_bins(to_bins, from_bins), None, says)

@@ -16,7 +16,7 @@ from labkit.course.checks.common import CheckFailed, TENSOR_ATOL, answer_values,
 from labkit.course.checks.kinds import WrongKind, not_finite, numbers
 from labkit.env import WORKSPACE_M
 
-__all__ = ["check_aligned_input", "check_normalize_pos", "check_bc_loss"]
+__all__ = ["check_aligned_input", "check_normalize_pos", "check_bc_loss", "grade_bins"]
 
 
 @time_limit()
@@ -252,3 +252,69 @@ def _reaches(total: Any, inputs: list) -> bool:
     except RuntimeError:  # a graph cut or freed by the answer
         return False
     return all(g is not None for g in grads)
+
+
+#: Bins per axis the homework's hidden test asks about (the notebook's are 8, 32, 128 and 512).
+GRADE_BINS = (3, 10, 100)
+
+
+def _grade_units() -> Any:
+    """Workspace units the hidden test bins: both ends, every bin edge of :data:`GRADE_BINS` and its
+    neighbours, and seeded random points, in a (rows, 3) float32 tensor as the notebook's positions are."""
+    import torch  # when the test runs: the checks of notebooks 01-03 import without it
+
+    edges = [-1.0 + 2.0 * k / bins for bins in GRADE_BINS for k in range(bins + 1)]
+    near = [e + d for e in edges for d in (-1e-4, 0.0, 1e-4) if -1.0 <= e + d <= 1.0]
+    points = torch.tensor(near + [-1.0, 1.0], dtype=torch.float32)
+    spread = torch.rand(299, generator=torch.Generator().manual_seed(4004)) * 2 - 1
+    values = torch.cat([points, spread])
+    return values[: len(values) // 3 * 3].reshape(-1, 3)
+
+
+@time_limit()
+def grade_bins(to_bins: Callable[[Any, int], Any], from_bins: Callable[[Any, int], Any]) -> None:
+    """Grade ``to_bins(units, bins)`` and ``from_bins(index, bins)`` (notebook 04's homework, hidden test).
+
+    The reference, computed here: bin k of ``bins`` covers units [-1 + 2k/bins, -1 + 2(k+1)/bins), the
+    top value 1 in the last bin, so ``to_bins`` is the floor of the shifted and scaled units, kept in
+    0 … bins - 1, and ``from_bins`` the bin's centre. Inputs the notebook does not use: bin counts
+    :data:`GRADE_BINS`, every bin edge and its neighbours, and seeded random units. Raises
+    :class:`CheckFailed` naming what is wrong; prints nothing.
+    """
+    import torch
+
+    units = _grade_units()
+    for bins in GRADE_BINS:
+        on = f"for bins={bins}"
+        want = torch.floor((units.double() + 1.0) / 2.0 * bins).long().clamp(0, bins - 1)
+        got = call_answer("to_bins", to_bins, units.clone(), bins, on=on)
+        if not isinstance(got, torch.Tensor) or got.shape != units.shape:
+            raise CheckFailed(f"to_bins returned {type(got).__name__} {on}; return a tensor of bin indices, one "
+                              "per unit, of the units' shape")
+        if got.is_floating_point():
+            raise CheckFailed(f"to_bins returned {got.dtype} values {on}; a bin index is an integer (.long())")
+        if int(got.max()) >= bins:
+            raise CheckFailed(f"to_bins is wrong {on}: the top value 1 gets index bins, one past the last bin: keep "
+                              "it in the last bin.")
+        if int(got.min()) < 0:
+            raise CheckFailed(f"to_bins is wrong {on}: some units get a negative index: -1 is the first bin's lower "
+                              "edge.")
+        wrong = got.long() != want
+        # a unit on a bin edge may round either way in float32: only a unit clear of every edge must match
+        edge = ((units.double() + 1.0) / 2.0 * bins - torch.round((units.double() + 1.0) / 2.0 * bins)).abs() < 1e-5
+        wrong &= ~edge | (got.long() - want).abs().gt(1)
+        if bool(wrong.any()):
+            raise CheckFailed(f"to_bins is wrong {on}: a unit lies in bin k when it is at least k bins' widths above "
+                              "-1 and less than k + 1 (round down, never to the nearest).")
+        index = torch.arange(bins)
+        centres = (index.double() + 0.5) / bins * 2.0 - 1.0
+        back = call_answer("from_bins", from_bins, index.clone(), bins, on=on)
+        if not isinstance(back, torch.Tensor) or back.shape != index.shape or not back.is_floating_point():
+            raise CheckFailed(f"from_bins returned {type(back).__name__} {on}; return a float tensor of units, one per "
+                              "index")
+        if not torch.allclose(back.double(), centres, atol=1e-6):
+            if torch.allclose(back.double(), centres - 1.0 / bins, atol=1e-6):
+                mistake = "it gives each bin's lower edge; the centre lies half a bin's width above it"
+            else:
+                mistake = "bin k's centre is the middle of its units, half a bin's width above its lower edge"
+            raise CheckFailed(f"from_bins is wrong {on}: {mistake}.")
