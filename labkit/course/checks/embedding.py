@@ -281,7 +281,7 @@ def grade_bins(to_bins: Callable[[Any, int], Any], from_bins: Callable[[Any, int
     :data:`GRADE_BINS`, every bin edge and its neighbours, and seeded random units. Raises
     :class:`CheckFailed` naming what is wrong; prints nothing.
     """
-    import torch
+    import torch  # when the test runs: the checks of notebooks 01-03 import without it
 
     units = _grade_units()
     for bins in GRADE_BINS:
