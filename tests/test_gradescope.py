@@ -392,16 +392,20 @@ def test_an_answer_that_loops_forever_is_stopped_and_the_rest_still_counts(grade
 
 
 def test_an_answer_that_ignores_the_interrupt_is_stopped_too(graded):
+    """The interrupt reaches the grading kernel, which waits for the answer's child and kills it
+    (labkit.course.isolation): an answer that swallows the interrupt is stopped as one that loops."""
     data = graded["deaf"]["data"]
     assert data["score"] == MAX_SCORE - FIRST_POINTS
-    assert "did not stop when interrupted" in by_name(data)["01_tiny: my_add"]["output"]
+    said = by_name(data)["01_tiny: my_add"]["output"]
+    assert f"ran past the {CELL_TIMEOUT_S} s a cell may take" in said and "graded as unanswered" in said
 
 
 def test_an_answer_that_kills_the_kernel_scores_zero_and_the_rest_still_counts(graded):
+    """``os._exit`` ends the answer's own child (labkit.course.isolation), never the grading kernel."""
     data = graded["kills"]["data"]
     tests = by_name(data)
     assert data["score"] == MAX_SCORE - 1.0
-    assert "the Python kernel died while it ran" in tests["01_tiny: my_double"]["output"]
+    assert "my_double's process ended before it returned (exit status 1)" in tests["01_tiny: my_double"]["output"]
     assert tests["01_tiny: my_double (hidden tests)"]["score"] == 0
     assert tests["01_tiny: my_add"]["score"] == 1.0 and tests["01_tiny: my_pair (hidden tests)"]["score"] == 1.0
 

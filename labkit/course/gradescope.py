@@ -7,10 +7,13 @@ what its ``run_autograder`` runs for every submission.
 
 How a submission is graded, and why so:
 
-- **Tests come from the instructor's copy.** The notebook executed is the instructor notebook
-  (in the bundle, never shown to students) with each answer cell's source taken from the
-  submission, matched by nbgrader's ``grade_id``, else by the function it defines. Every other
-  cell, checks and hidden tests included, is the instructor's: a student cannot edit a test.
+- **Tests come from the instructor's copy, and no submitted code runs beside them.** The notebook
+  executed is the instructor notebook (in the bundle, never shown to students); every cell,
+  checks and hidden tests included, is the instructor's, and each answer cell is the instructor's
+  stub with the submitted cell's source (matched by nbgrader's ``grade_id``, else by the function
+  it defines) bound apart: each call of a student's function runs it in a sealed child and the
+  check judges what it returned (:mod:`labkit.course.isolation`), so a submission earns only
+  what its functions return.
 - **One Gradescope test per graded cell**, with the cell's nbgrader points and the check's own
   feedback (its exception's message) as ``output``. A grade cell's hidden tests
   (``### BEGIN HIDDEN TESTS`` ... ``### END HIDDEN TESTS``) run as a cell of their own and are a
@@ -68,6 +71,7 @@ from labkit.course.bundle import (BUNDLE_FORMAT, CACHE_DIR, DEFAULT_CELL_TIMEOUT
 from labkit.course.cache import CACHE_ENV
 from labkit.course.cells import recorded_role
 from labkit.course.execution import notebook_env
+from labkit.course.isolation import require_sandbox
 from labkit.course.nbgrader import AUTOGRADE_CELL_TIMEOUT_S
 from labkit.course.results import (HIDDEN_VISIBILITY, MAX_OUTPUT_CHARS, Test, exercises_of, failed_tests,
                                    notebook_tests, redacted_lines, results_json, shown)
@@ -206,6 +210,7 @@ def _challenge(source: Path, suite_name: str, submission: Path,
 
 def _grade(root: Path, submission: Path, cell_timeout_s: int | None, time_limit_s: int | None) -> dict[str, Any]:
     start = time.monotonic()
+    require_sandbox()  # no grading that a submission could talk into a pass
     source = root / "source"
     manifest = read_manifest(source)
     cell_timeout = int(cell_timeout_s or manifest.get("cell_timeout_s") or DEFAULT_CELL_TIMEOUT_S)

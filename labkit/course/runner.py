@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 import nbformat
 from nbformat import NotebookNode
 
-from labkit.course import cells
+from labkit.course import cells, isolation
 
 if TYPE_CHECKING:
     from labkit.course.submission import Answer
@@ -80,7 +80,8 @@ class Settings:
 
 
 def plan(nb: NotebookNode, answers: Mapping[str, Answer]) -> list[Step]:
-    """The cells to run: the instructor's, answers from ``answers`` (else stubs), grade cells split."""
+    """The cells to run: the instructor's, answers from ``answers`` (else stubs) bound apart
+    (:func:`labkit.course.isolation.cell_code`), grade cells split."""
     steps = []
     for index, cell in enumerate(nb.cells):
         if cell.cell_type != "code" or not cell.source.strip():
@@ -89,8 +90,10 @@ def plan(nb: NotebookNode, answers: Mapping[str, Answer]) -> list[Step]:
         grade_id = str(role.get("grade_id", ""))
         if role.get("solution"):
             given = answers.get(grade_id)
-            code = given.code if given is not None and given.code is not None else cells.strip_solutions(cell.source)
-            steps.append(Step(index, "answer", code, grade_id))
+            stub = cells.strip_solutions(cell.source)
+            code = given.code if given is not None and given.code is not None else stub
+            # the kernel runs the instructor's stub; the submitted code runs only in each call's sealed child
+            steps.append(Step(index, "answer", isolation.cell_code(stub, grade_id, code), grade_id))
         elif role.get("grade"):
             steps += [Step(index, "hidden" if hidden else "visible", code, grade_id)
                       for hidden, code in cells.hidden_pieces(cell.source)]

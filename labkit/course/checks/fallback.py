@@ -25,8 +25,14 @@ def exercise(student_fn: Callable[..., R], reference_fn: Callable[..., R]) -> Ca
     later one. Otherwise ``student_fn`` is used.
     Any other exception from ``student_fn`` propagates: a wrong answer should be seen.
     Whose answer a call gave, :func:`whose` says (so a cell's printout never calls labkit's "yours").
+    While graded (``student_fn`` is a :class:`labkit.course.isolation.Isolated`), ``reference_fn``
+    answers every call.
     """
-    use_reference = False
+    # graded apart (labkit.course.isolation): the cells after an exercise use labkit's version, so
+    # that no exercise's grade rests on another's answer
+    use_reference = bool(getattr(student_fn, "isolated", False))
+    if use_reference:
+        print("Graded apart: the cells below use labkit's own version of this exercise.")
 
     @functools.wraps(student_fn)
     def call(*args: Any, **kwargs: Any) -> R:
@@ -42,7 +48,7 @@ def exercise(student_fn: Callable[..., R], reference_fn: Callable[..., R]) -> Ca
                 print("Exercise not answered yet: the cells below use labkit's own version until you answer it.")
         return reference_fn(*args, **kwargs)
 
-    call.answered = None  # not known before its first call
+    call.answered = False if use_reference else None  # None: not known before its first call
     return call
 
 
