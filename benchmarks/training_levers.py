@@ -21,14 +21,20 @@ script lists both.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import statistics
 import time
+from collections.abc import Iterator
+from types import SimpleNamespace
 
 import torch
+import torch.nn.functional as F
 
 from labkit import bench
 from labkit import policy as policy_module
-from labkit.policy import Policy, get_config
+from labkit.embedding import ObjectEmbedding, aligned_input
+from labkit.policy import Policy, get_config, shrink
+from labkit.stacking import early_fusion
 from labkit.training import MEMORY_FORMAT, _adam_options, _parameter_groups, get_recipe, uses_bf16
 
 #: Each lever: its name and the changes it makes to the recipe's step (keywords of _step_rate).
@@ -39,9 +45,51 @@ LEVERS = (
     ("Adam unfused (foreach)", {"fused": False}),
     ("one thread", {"threads": 1}),
     ("batch 40 (same samples, half the steps)", {"batch": 40}),
+    ("input built channels-first (textbook path)", {"undo": "input"}),
+    ("nn.Embedding's own lookup", {"undo": "lookup"}),
+    ("autograd's slice for trimmed kernels", {"undo": "slice"}),
+    ("one-row maps by the convolution", {"undo": "one_row"}),
 )
 STEPS = 10
 WARMUP_STEPS = 3
+
+
+def _textbook_view(self: Policy, rgb: torch.Tensor, seg: torch.Tensor | None):
+    """Policy._view as the notebooks compose it: aligned_input, then early_fusion, channels first."""
+    b, n, height, width = rgb.shape[:4]
+    size = self.config.image_size
+    pixels = shrink(rgb.reshape(b * n, height, width, 3).movedim(-1, 1).float(), size, masks=False)
+    masks = shrink(seg.reshape(b * n, 1, height, width), size, masks=True)[:, 0] if self.embedding is not None else None
+    image = aligned_input(pixels.movedim(1, -1), masks, self.embedding)
+    return early_fusion(image.reshape(b, n, *image.shape[1:])), (masks.reshape(b, n, *size) if masks is not None else None)
+
+
+def _conv_one_row(x, weight, bias, stride, before, after):
+    return F.conv2d(F.pad(x, (before, after)), weight, bias, (1, stride))
+
+
+#: What each "undo" puts back: the object, the attribute, the implementation the recipe replaced.
+UNDO = {
+    "input": (Policy, "_view", _textbook_view),
+    "lookup": (ObjectEmbedding, "vectors", lambda self, masks: self.table(masks.long())),
+    "slice": (policy_module, "_KernelPart", SimpleNamespace(apply=lambda weight, rows, cols: weight[:, :, rows, cols])),
+    "one_row": (policy_module, "_one_row", _conv_one_row),
+}
+
+
+@contextlib.contextmanager
+def _undone(what: str | None) -> Iterator[None]:
+    """The recipe with one of its speed-ups taken out again, for the length of the block."""
+    if what is None:
+        yield
+        return
+    owner, name, old = UNDO[what]
+    kept = owner.__dict__[name] if isinstance(owner, type) else getattr(owner, name)
+    setattr(owner, name, old)
+    try:
+        yield
+    finally:
+        setattr(owner, name, kept)
 
 
 def _policy(config: str, trim: bool, memory_format: torch.memory_format) -> Policy:
@@ -57,28 +105,29 @@ def _policy(config: str, trim: bool, memory_format: torch.memory_format) -> Poli
 
 def _step_rate(config: str, trim: bool = True, memory_format: torch.memory_format = MEMORY_FORMAT,
                fused: bool = True, threads: int | None = None, batch: int | None = None,
-               compiled: bool = False) -> tuple[float, float]:
+               compiled: bool = False, undo: str | None = None) -> tuple[float, float]:
     """(samples/s of the median steady step, seconds of the first step) for one setting."""
     recipe = get_recipe("notebook")
     before = torch.get_num_threads()
     torch.set_num_threads(threads or before)
     try:
-        policy = _policy(config, trim, memory_format)
-        options = _adam_options(torch.device("cpu")) if fused else {"foreach": True}
-        optimizer = torch.optim.Adam(_parameter_groups(policy, recipe), lr=recipe.lr, **options)
-        size = batch or recipe.batch_size
-        inputs = bench._random_batch(policy.config, size, shrunk=True)
-        bf16 = uses_bf16(recipe, torch.device("cpu"))
-        step = bench._train_step
-        if compiled:
-            model = torch.compile(policy)
-            step = lambda _policy, *args: bench._train_step(model, *args)  # noqa: E731
-        times = []
-        for _ in range(STEPS + WARMUP_STEPS):
-            start = time.perf_counter()
-            step(policy, optimizer, inputs, bf16)
-            times.append(time.perf_counter() - start)
-        return size / statistics.median(times[WARMUP_STEPS:]), times[0]
+        with _undone(undo):
+            policy = _policy(config, trim, memory_format)
+            options = _adam_options(torch.device("cpu")) if fused else {"foreach": True}
+            optimizer = torch.optim.Adam(_parameter_groups(policy, recipe), lr=recipe.lr, **options)
+            size = batch or recipe.batch_size
+            inputs = bench._random_batch(policy.config, size, shrunk=True)
+            bf16 = uses_bf16(recipe, torch.device("cpu"))
+            step = bench._train_step
+            if compiled:
+                model = torch.compile(policy)
+                step = lambda _policy, *args: bench._train_step(model, *args)  # noqa: E731
+            times = []
+            for _ in range(STEPS + WARMUP_STEPS):
+                start = time.perf_counter()
+                step(policy, optimizer, inputs, bf16)
+                times.append(time.perf_counter() - start)
+            return size / statistics.median(times[WARMUP_STEPS:]), times[0]
     finally:
         torch.set_num_threads(before)
 

@@ -37,11 +37,11 @@ from torchvision.models import resnet18
 import labkit
 from labkit.atomic import atomic_write
 from labkit.catalog import NUM_SEMANTIC_IDS
-from labkit.embedding import DEFAULT_EMBEDDING_DIM, ObjectEmbedding, aligned_input
+from labkit.embedding import DEFAULT_EMBEDDING_DIM, ObjectEmbedding
 from labkit.argcheck import int_in_range
 from labkit.env import DEFAULT_IMAGE_SIZE_PX, IMAGE_SIDE_RANGE_PX, WORKSPACE_M
 from labkit.keypoints import DEFAULT_KEYPOINTS, KEYPOINT_SCORINGS, LanguageKeypoints, build_keypoint_head
-from labkit.stacking import DEFAULT_FRAMES, early_fusion, stack_observations
+from labkit.stacking import DEFAULT_FRAMES, stack_observations
 
 #: The camera views; both go through the one trunk.
 VIEWS = ("top", "front")
@@ -197,6 +197,45 @@ def _taps_used(size: int, kernel: int, stride: int, padding: int) -> tuple[int, 
     return first, last, before, after
 
 
+class _KernelPart(torch.autograd.Function):
+    """``weight[:, :, rows, cols]`` whose gradient is laid out as the weight is (channels-last).
+
+    Why: autograd's own slice gives a channels-first gradient, which is then copied into the
+    channels-last weight's layout once per trimmed kernel and step.
+    """
+
+    @staticmethod
+    def forward(ctx, weight: torch.Tensor, rows: slice, cols: slice) -> torch.Tensor:
+        ctx.save_for_backward(weight)
+        ctx.part = rows, cols
+        return weight[:, :, rows, cols]
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None, None]:
+        (weight,) = ctx.saved_tensors
+        whole = torch.zeros_like(weight)  # the weight's own layout; the skipped taps' gradient is zero
+        whole[:, :, ctx.part[0], ctx.part[1]] = grad
+        return whole, None, None
+
+
+def _one_row(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, stride: int, before: int,
+             after: int) -> torch.Tensor:
+    """A convolution of one-row maps (B, C, 1, W) by a one-row kernel (O, C, 1, k), as one matrix product.
+
+    Why: on such small maps a CPU's convolution is slow backward: for one of ResNet-18's last-stage
+    convolutions at the notebook's 32×64 input, forward and backward took 10.5 ms as a convolution
+    and 4.4 ms as this product (2-core AVX2 CPU).
+    """
+    b, c, _, width = x.shape
+    o, k = weight.shape[0], weight.shape[-1]
+    rows = F.pad(x, (before, after)).permute(0, 2, 3, 1)  # (B, 1, W', C)
+    windows = rows.unfold(2, k, stride).transpose(-1, -2)  # (B, 1, L, k, C): each output's inputs
+    out = windows.reshape(-1, k * c) @ weight.permute(0, 2, 3, 1).reshape(o, k * c).T  # (B·L, O)
+    if bias is not None:
+        out = out + bias
+    return out.reshape(b, 1, -1, o).permute(0, 3, 1, 2)  # (B, O, 1, L), channels last
+
+
 class TrimmedConv2d(nn.Conv2d):
     """A convolution that skips the kernel rows and columns which, at this input's size, meet only zero padding.
 
@@ -215,7 +254,11 @@ class TrimmedConv2d(nn.Conv2d):
         w = _taps_used(x.shape[-1], self.kernel_size[1], self.stride[1], self.padding[1])
         if (h[0], h[1], w[0], w[1]) == (0, self.kernel_size[0] - 1, 0, self.kernel_size[1] - 1):
             return super().forward(x)
-        weight = self.weight[:, :, h[0]:h[1] + 1, w[0]:w[1] + 1]
+        weight = _KernelPart.apply(self.weight, slice(h[0], h[1] + 1), slice(w[0], w[1] + 1))
+        # the matrix product in training only, where its backward is the gain: acting keeps the
+        # convolution's rounding, which the stored results were made with (tests/test_shipped_replay.py)
+        if torch.is_grad_enabled() and x.shape[-2] == 1 and weight.shape[-2] == 1 and h[2] == h[3] == 0 and self.groups == 1:
+            return _one_row(x, weight, self.bias, self.stride[1], w[2], w[3])
         if h[2] == h[3] and w[2] == w[3]:
             return F.conv2d(x, weight, self.bias, self.stride, (h[2], w[2]), 1, self.groups)
         return F.conv2d(F.pad(x, (w[2], w[3], h[2], h[3])), weight, self.bias, self.stride, 0, 1, self.groups)
@@ -274,18 +317,27 @@ class Policy(nn.Module):
         return self._view(rgb, seg)[0]
 
     def _view(self, rgb: torch.Tensor, seg: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """The network input and the masks at the network's size (B, n, h, w) (None without an embedding)."""
+        """The network input and the masks at the network's size (B, n, h, w) (None without an embedding).
+
+        The input is F = [I; M'] of each frame (:func:`~labkit.embedding.aligned_input`), the n
+        frames fused into n·(3+D) channels (:func:`~labkit.stacking.early_fusion`), the same numbers
+        bit for bit (tests/test_batches.py). It is built with the channels last, the order the
+        convolutions read (``training.MEMORY_FORMAT``): built channels-first, it was copied into
+        that order forward and back, 26 ms of a notebook training step on a 2-core AVX2 CPU.
+        """
         b, n, height, width = rgb.shape[:4]
         if n != self.config.frames:
             raise ValueError(f"this policy stacks {self.config.frames} frame(s), got {n}")
-        size = self.config.image_size
-        pixels = shrink(rgb.reshape(b * n, height, width, 3).movedim(-1, 1).float(), size, masks=False)
-        masks = None
-        if self.embedding is not None:
-            masks = shrink(seg.reshape(b * n, 1, height, width), size, masks=True)[:, 0]
-        image = aligned_input(pixels.movedim(1, -1), masks, self.embedding)  # F = [I; M'], (b·n, C, h, w)
-        image = image.reshape(b, n, *image.shape[1:])
-        return early_fusion(image), (masks.reshape(b, n, *size) if masks is not None else None)
+        h, w = size = self.config.image_size
+        pixels = rgb.reshape(b * n, height, width, 3).float().permute(0, 3, 1, 2)  # channels-last (b·n, 3, H, W)
+        pixels = shrink(pixels, size, masks=False).permute(0, 2, 3, 1).reshape(b, n, h, w, 3) / 255.0  # I
+        pixels = pixels.permute(0, 2, 3, 1, 4)  # (b, h, w, n, 3)
+        if self.embedding is None:
+            return pixels.reshape(b, h, w, n * 3).permute(0, 3, 1, 2), None
+        masks = shrink(seg.reshape(b, n, height, width), size, masks=True)  # (b, n, h, w)
+        embedded = self.embedding.vectors(masks.permute(0, 2, 3, 1))  # M': (b, h, w, n, D)
+        image = torch.cat([pixels, embedded], dim=-1)  # [I; M'] of each frame: (b, h, w, n, 3+D)
+        return image.reshape(b, h, w, -1).permute(0, 3, 1, 2), masks  # frames fused: (b, n·(3+D), h, w)
 
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Predict pos (workspace units), rot (raw quaternion) and release from a batch.

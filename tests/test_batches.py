@@ -42,6 +42,29 @@ def test_shrunk_images_are_what_the_policy_sees(folder):
     assert ds.shrunk((32, 64)) is ds.obs  # the data's own size: nothing to shrink
 
 
+@pytest.mark.parametrize("config", ["ours", "no_embedding", "no_stacking"])
+@pytest.mark.parametrize("shrunk", [False, True])
+def test_the_policy_sees_the_textbook_input(folder, config, shrunk):
+    """Policy.view_input, built channels-last for the convolutions, is F = [I; M'] of each frame
+    (aligned_input) with the frames fused (early_fusion), bit for bit."""
+    from labkit.embedding import aligned_input
+    from labkit.stacking import early_fusion
+
+    policy = Policy(get_config(config, image_size=(16, 32), observation_size=(32, 64))).eval()
+    n = policy.config.frames
+    batch = DemoDataset(folder, frames=n).batch(np.array([0, 5]), image_size=(16, 32) if shrunk else None)
+    for view in ("top", "front"):
+        rgb, seg = batch[f"rgb_{view}"], batch[f"seg_{view}"]
+        b, _, h, w = rgb.shape[:4]
+        pixels = shrink(rgb.reshape(b * n, h, w, 3).movedim(-1, 1).float(), (16, 32), masks=False).movedim(1, -1)
+        masks = shrink(seg.reshape(b * n, 1, h, w), (16, 32), masks=True)[:, 0] if policy.embedding is not None else None
+        want = early_fusion(aligned_input(pixels, masks, policy.embedding).reshape(b, n, -1, 16, 32))
+        with torch.no_grad():
+            got = policy.view_input(rgb, seg)
+        assert got.shape == want.shape and torch.equal(got, want), view
+        assert got.is_contiguous(memory_format=torch.channels_last)
+
+
 def test_with_frames_shares_the_arrays(folder):
     one = DemoDataset(folder)
     four = one.with_frames(4)

@@ -29,6 +29,22 @@ def test_embedding_shapes_and_alignment():
     assert aligned_input(rgb, masks, None).shape == (2, 3, 4, 6)
 
 
+def test_embedding_vectors_are_its_rows_and_its_gradient_is_the_embeddings():
+    """``vectors`` (channels last, what the policy reads) looks up the same rows as nn.Embedding,
+    and its gradient is nn.Embedding's, the same from run to run."""
+    emb = ObjectEmbedding(catalog.NUM_SEMANTIC_IDS, 8)
+    masks = torch.randint(0, catalog.NUM_SEMANTIC_IDS, (3, 5, 7), generator=torch.Generator().manual_seed(1))
+    assert torch.equal(emb.vectors(masks), emb.table(masks.long())) and torch.equal(emb(masks), emb.vectors(masks).movedim(-1, -3))
+    upstream = torch.randn(3, 5, 7, 8, generator=torch.Generator().manual_seed(2))
+    grads = []
+    for lookup in (emb.vectors, emb.vectors, lambda m: emb.table(m.long())):
+        emb.zero_grad(set_to_none=True)
+        (lookup(masks) * upstream).sum().backward()
+        grads.append(emb.table.weight.grad.clone())
+    assert torch.equal(grads[0], grads[1])
+    torch.testing.assert_close(grads[0], grads[2], rtol=1e-6, atol=1e-6)
+
+
 def test_embedding_bad_ids():
     emb = ObjectEmbedding(10, 4)
     with pytest.raises(ValueError, match="0..9"):
@@ -311,6 +327,35 @@ def test_the_shipped_checkpoint_loads_bit_for_bit(tmp_path):
     torch.save({**payload, "state_dict": old_names}, tmp_path / "labkit_0_4.pt")
     old_state = load_policy(tmp_path / "labkit_0_4.pt").state_dict()
     assert sorted(old_state) == sorted(state) and all(torch.equal(old_state[k], state[k]) for k in state)
+
+
+@pytest.mark.parametrize("size", [(1, 2), (2, 4), (1, 1), (5, 3), (1, 5)])
+@pytest.mark.parametrize("layout", [torch.channels_last, torch.contiguous_format])
+@pytest.mark.parametrize("stride", [1, 2])
+def test_a_trimmed_convolution_is_the_convolution(size, layout, stride):
+    """TrimmedConv2d gives Conv2d's outputs and gradients where its kernel meets padding only, the
+    skipped taps' gradient exactly zero and laid out as the weight is."""
+    from labkit.policy import TrimmedConv2d
+
+    torch.manual_seed(0)
+    plain = torch.nn.Conv2d(16, 8, 3, stride=stride, padding=1, bias=stride == 2).to(memory_format=layout)
+    trimmed = torch.nn.Conv2d(16, 8, 3, stride=stride, padding=1, bias=stride == 2).to(memory_format=layout)
+    trimmed.load_state_dict(plain.state_dict())
+    trimmed.__class__ = TrimmedConv2d
+    x = torch.randn(4, 16, *size).to(memory_format=layout)
+    a, b = x.clone().requires_grad_(), x.clone().requires_grad_()
+    out_plain, out_trimmed = plain(a), trimmed(b)
+    torch.testing.assert_close(out_trimmed, out_plain, rtol=1e-5, atol=1e-5)
+    upstream = torch.randn_like(out_plain)
+    (out_plain * upstream).sum().backward()
+    (out_trimmed * upstream).sum().backward()
+    torch.testing.assert_close(b.grad, a.grad, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(trimmed.weight.grad, plain.weight.grad, rtol=1e-5, atol=1e-5)
+    assert trimmed.weight.grad.stride() == trimmed.weight.stride()
+    if stride == 2:
+        torch.testing.assert_close(trimmed.bias.grad, plain.bias.grad, rtol=1e-5, atol=1e-5)
+    if size[0] == 1:  # a one-row map: the kernel's first and last rows meet only the padding
+        assert not trimmed.weight.grad[:, :, [0, 2]].any()
 
 
 def test_keypoint_head_sizes():
