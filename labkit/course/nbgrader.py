@@ -164,7 +164,8 @@ def configure_nbgrader(c: Config) -> None:
     exercise's hint (the ``### HINT:`` line) would be lost; labkit's replaces it by the same stub
     as ``python -m labkit notebooks`` (:func:`labkit.course.cells.strip_solutions`), so nbgrader's
     release and ``notebooks/`` have the same cells. Autograding also gets a per-cell timeout long
-    enough for the course's cells, and feedback loses the hidden tests' source
+    enough for the course's cells, executes the instructor's cells with each answer run apart
+    (:mod:`labkit.course.autograde`), and feedback loses the hidden tests' source
     (:func:`hide_hidden_tests`). nbgrader must be installed (it is imported here).
     """
     from nbgrader.converters import GenerateAssignment
@@ -182,6 +183,18 @@ def configure_nbgrader(c: Config) -> None:
 
     feedback = GenerateFeedback.class_traits()["preprocessors"].default()
     c.GenerateFeedback.preprocessors = [_feedback_without_hidden_tests(), *feedback]
+    # autograde executes the instructor's cells, each answer run apart in a sealed child
+    # (labkit.course.autograde, labkit.course.isolation), then shows the submission's cells again
+    from nbgrader.converters import Autograde  # nbgrader only where a course configures it
+    from nbgrader.preprocessors import Execute  # nbgrader only where a course configures it
+
+    from labkit.course.autograde import isolate_answers, restore_answers  # it imports nbgrader's pieces
+
+    steps = Autograde.class_traits()["autograde_preprocessors"].default()
+    if Execute not in steps:
+        raise RuntimeError("this nbgrader's autograde has no Execute step to grade the answers around")
+    at = steps.index(Execute)
+    c.Autograde.autograde_preprocessors = [*steps[:at], isolate_answers(), Execute, restore_answers(), *steps[at + 1:]]
 
 
 @functools.cache
