@@ -3,11 +3,9 @@
 Each notebook of ``solutions/`` is bundled (:func:`labkit.course.gradescope.build_bundle`) and
 three submissions of it are graded by :func:`labkit.course.gradescope.grade`, what the bundle's
 ``run_autograder`` runs, in a folder laid out as Gradescope's: the instructor's answers (full
-points on every test) and a copy with only its first answer filled in (exactly the points of that
-exercise's test, 0 for every other). The untouched student copy (0: every test fails) is graded
-for the first notebook only: in every other notebook the partial copy's unanswered exercises are
-the same case, and each grading runs a whole notebook (``tests/test_gradescope.py`` grades an
-untouched copy of its own small notebook too).
+points on every test), the untouched student copy (0: every test fails, homework included) and a
+copy with only its first answer filled in (exactly the points of that exercise's test, 0 for every
+other). ``tests/test_grading_attacks.py`` grades attacks on notebook 01's untouched copy.
 
 The kernels use the repository's own notebook cache (``data/cache``, or ``$LABKIT_NOTEBOOK_CACHE``
 as set outside): with the cache the notebooks filled, nothing trains, as on Gradescope after
@@ -69,9 +67,8 @@ def bundled(tmp_path_factory):
     return source
 
 
-#: (notebook, copy) pairs graded: every notebook's instructor and partial copies, the first one's untouched copy.
-CASES = [(notebook, copy) for notebook in NOTEBOOKS for copy in COPIES
-         if copy != "untouched" or notebook == NOTEBOOKS[0]]
+#: (notebook, copy) pairs graded: every notebook's three copies.
+CASES = [(notebook, copy) for notebook in NOTEBOOKS for copy in COPIES]
 
 
 @pytest.mark.parametrize("notebook, copy", CASES, ids=[f"{n.stem}-{c}" for n, c in CASES])
