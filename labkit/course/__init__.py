@@ -19,6 +19,9 @@ this package holds what only the course uses:
   gradescope``): :mod:`~labkit.course.bundle` (the zip), :mod:`~labkit.course.submission` (a
   submission's files and answers), :mod:`~labkit.course.runner` (cells run in a kernel) and
   :mod:`~labkit.course.results` (outcomes to Gradescope's results).
+- :mod:`labkit.course.isolation`: how both graders run a student's code, each call in a child
+  sealed by :mod:`~labkit.course.sandbox`, so that it cannot change a verdict;
+  :mod:`~labkit.course.autograde` does it for nbgrader's autograde.
 - :mod:`labkit.course.summary`: the course in one table (notebook 08's last section).
 
 The names these modules had before 0.8: CHANGELOG.md.
