@@ -456,8 +456,9 @@ def collect(path: str | Path, n: int, seed: int = 0, workers: int = 1,
         rss: dict[int, float] = {}
         new_attempts = new_failed = 0
         next_attempt = index
+        # the episodes already on disk start the bar, so that its rate is of the ones rolled out now
         bar = progress(total=share, desc="collecting demos" if count == 1 else f"collecting shard {index}/{count}",
-                       unit="demo")
+                       unit="demo", initial=min(share, len(kept)))
         started: set[int] = set()
         decisions = _decisions(folder, _env_kwargs(settings, task), int(seed), int(workers), (index, count), kept,
                                failed, rss, started, max_attempts)
@@ -468,7 +469,7 @@ def collect(path: str | Path, n: int, seed: int = 0, workers: int = 1,
                 if reason is None:
                     kept.add(attempt)
                     plan_kept.append(attempt)
-                    bar.update(1)
+                    bar.update(int(new))
                 elif new:
                     failed[attempt] = reason
                     new_failed += 1
@@ -478,6 +479,9 @@ def collect(path: str | Path, n: int, seed: int = 0, workers: int = 1,
                     break  # (else the attempt budget ran out: next_attempt is the first one left undecided)
         finally:
             decisions.close()  # stops the workers (attempts past the last success are not waited for)
+            if bar.n != len(plan_kept):  # an episode on disk that the plan did not take
+                bar.n = len(plan_kept)
+                bar.refresh()
             bar.close()
             remove_stale_temporaries(folder)  # of a worker stopped mid-write (all are stopped now)
         complete = _finish(folder, meta, plan_kept, share, kept, failed, int(seed))

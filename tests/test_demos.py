@@ -85,6 +85,23 @@ def test_resume_after_a_stop_equals_an_uninterrupted_run(reference, tmp_path):
     assert_same_folder(tmp_path / "r", reference)
 
 
+def test_the_progress_bar_counts_the_episodes_on_disk_as_done(reference, tmp_path, capsys):
+    """A resumed collection's bar starts at what is on disk, so its rate is of the episodes rolled
+    out now (a fully cached run once showed some 100,000 demos/s)."""
+    shutil.copytree(reference, tmp_path / "c")
+    for stale in (tmp_path / "c").glob(".*.tmp"):
+        stale.unlink()
+    sorted((tmp_path / "c").glob("*.npz"))[-1].unlink()  # one episode lost
+    capsys.readouterr()
+    assert collect_demos(tmp_path / "c", N, seed=0, image_size=SMALL).summary.new_attempts == 1
+    bar = capsys.readouterr().err
+    assert f"{N - 1}/{N}" in bar and f"{N}/{N}" in bar
+    collect_demos(tmp_path / "c", N, seed=0, image_size=SMALL)
+    bar = capsys.readouterr().err
+    assert f"{N}/{N}" in bar and "?demo/s" in bar, bar  # nothing rolled out: no rate
+    assert_same_folder(tmp_path / "c", reference)
+
+
 def test_growing_n_extends_the_same_sequence(reference, tmp_path):
     collect_demos(tmp_path / "g", N // 2, seed=0, workers=2, image_size=SMALL)
     collect_demos(tmp_path / "g", N, seed=0, image_size=SMALL)
