@@ -632,6 +632,21 @@ def load_results(path: str | Path) -> dict[str, Any]:
     return table
 
 
+def _what_the_rounds_did(rounds: list[dict[str, Any]]) -> str:
+    """Whether the learner's labels moved DAgger from its round 0, which had demonstrations only."""
+    first, last = rounds[0], rounds[-1]
+    before, after = f"{first['successes']}/{first['episodes']}", f"{last['successes']}/{last['episodes']}"
+    if len(rounds) == 1:
+        return f"DAgger had no round after round 0 (demonstrations only, {before}): no learner label was used."
+    if last["successes"] > first["successes"]:
+        return f"The learner's labels took DAgger from {before} at round 0 (demonstrations only) to {after}."
+    if last["successes"] == first["successes"]:
+        return (f"The learner's labels left DAgger where its round 0 (demonstrations only) was, {before}: "
+                "whatever separates it from BC comes from its demonstrations, not from them.")
+    return (f"DAgger's last round did worse than its round 0 (demonstrations only): {before} -> {after}; "
+            "here the learner's labels cost it successes.")
+
+
 def _rate(entry: dict[str, Any]) -> str:
     low, high = entry["interval"]
     return f"{entry['success_rate']:.0%} ({entry['successes']}/{entry['episodes']}; {low:.0%}–{high:.0%})"
@@ -681,6 +696,7 @@ def conclusion(results: dict[str, Any], off_plan: float | None = None) -> str:
         lines.append(f"At {row['labels']} labels: BC {_rate(bc)}, DAgger {_rate(dg)}. {verdict}.")
         lines.append("  DAgger's rounds: " + " -> ".join(f"round {r['round']} {r['successes']}/{r['episodes']}"
                                                          for r in dg["rounds"]) + ".")
+        lines.append("  " + _what_the_rounds_did(dg["rounds"]))
         lines.append(f"  Recoveries after a missed first grip: BC {_recovered(bc)}, DAgger {_recovered(dg)}.")
         if points <= 0:
             learner_labels = dg["labels"] - ACTIONS_PER_EPISODE * dg["demos"]

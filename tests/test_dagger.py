@@ -602,3 +602,27 @@ def test_the_settings_old_name_warns_and_is_the_new_class():
         assert dagger.Scale is Settings
     with pytest.raises(AttributeError, match="no attribute 'AggregatedDataset'"):
         dagger.AggregatedDataset  # noqa: B018 - gone: DemoDataset.aggregate
+
+
+def _method(successes: int, interval: tuple[float, float], rounds: list[int] | None = None, demos: int = 20,
+            labels: int = 80) -> dict:
+    entry = {"success_rate": successes / 20, "successes": successes, "episodes": 20, "interval": list(interval),
+             "recovery": {"rate": None, "recovered": 0, "missed": 0}, "demos": demos, "labels": labels}
+    if rounds is not None:
+        entry["rounds"] = [{"round": r, "successes": k, "episodes": 20} for r, k in enumerate(rounds)]
+    return entry
+
+
+@pytest.mark.parametrize("bc, dg, said", [
+    ((18, (0.7, 0.97)), (2, (0.03, 0.3), [4, 2, 2]), ["BC beat DAgger by 80 points", "did worse than its round 0", "4/20 -> 2/20"]),
+    ((2, (0.03, 0.3)), (18, (0.7, 0.97), [3, 9, 18]), ["DAgger beat BC by 80 points", "took DAgger from 3/20 at round 0", "to 18/20"]),
+    ((2, (0.03, 0.3)), (4, (0.06, 0.4), [4, 1, 4]), ["DAgger is ahead by 10 points, but the intervals overlap",
+                                                     "left DAgger where its round 0", "comes from its demonstrations"]),
+    ((5, (0.1, 0.47)), (5, (0.1, 0.47), [5]), ["they tied", "no learner label was used"]),
+])
+def test_the_conclusion_says_what_the_rounds_did(bc, dg, said):
+    """Every outcome gets its sentence, and a lead that round 0 already had is not credited to the learner's labels."""
+    results = {"budgets": [{"labels": 80, "bc": _method(*bc, demos=20), "dagger": _method(*dg, demos=10)}]}
+    text = dagger.conclusion(results)
+    for part in said:
+        assert part in text, text
