@@ -95,8 +95,11 @@ def test_ctrl_c_stops_the_collection_and_its_workers(tmp_path):
     script = UNGUARDED.replace('"demos", 2,', '"demos", 500,')
     (tmp_path / "homework.py").write_text(script)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    # SIGINT at its default in the script, as in a terminal: a command started in the background
+    # (`pytest … &`, as .ci/run starts its parts) inherits SIGINT ignored, and then so would the script
     proc = subprocess.Popen([sys.executable, "homework.py"], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + TIMEOUT_S
         while time.monotonic() < deadline and proc.poll() is None and not list(tmp_path.glob("demos/episode_*")):
