@@ -226,7 +226,7 @@ def _one_row(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, s
     convolutions at the notebook's 32×64 input, forward and backward took 10.5 ms as a convolution
     and 4.4 ms as this product (2-core AVX2 CPU).
     """
-    b, c, _, width = x.shape
+    b, c = x.shape[:2]
     o, k = weight.shape[0], weight.shape[-1]
     rows = F.pad(x, (before, after)).permute(0, 2, 3, 1)  # (B, 1, W', C)
     windows = rows.unfold(2, k, stride).transpose(-1, -2)  # (B, 1, L, k, C): each output's inputs
@@ -257,7 +257,8 @@ class TrimmedConv2d(nn.Conv2d):
         weight = _KernelPart.apply(self.weight, slice(h[0], h[1] + 1), slice(w[0], w[1] + 1))
         # the matrix product in training only, where its backward is the gain: acting keeps the
         # convolution's rounding, which the stored results were made with (tests/test_shipped_replay.py)
-        if torch.is_grad_enabled() and x.shape[-2] == 1 and weight.shape[-2] == 1 and h[2] == h[3] == 0 and self.groups == 1:
+        one_row = x.shape[-2] == 1 and weight.shape[-2] == 1 and h[2] == h[3] == 0 and self.groups == 1
+        if one_row and torch.is_grad_enabled():
             return _one_row(x, weight, self.bias, self.stride[1], w[2], w[3])
         if h[2] == h[3] and w[2] == w[3]:
             return F.conv2d(x, weight, self.bias, self.stride, (h[2], w[2]), 1, self.groups)
